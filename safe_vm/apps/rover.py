@@ -15,7 +15,9 @@ One periodic job, ``SafeNode``, every ``control_period_ms`` (100 ms, the LiDAR's
    task deadline is respected") the node polls every ``poll_us`` for the answer to
    *this* period's d (``VectorMsg.ref`` = its seq; ``max_answer_age`` periods of lag
    allowed, default 0) until ``answer_timeout_ms`` after the release;
-6. the safety zones (``safe_vm.rover.zones``) on d and the answer -> (v, omega);
+6. the safety zones (``safe_vm.rover.zones``) on d and the answer -> (v, omega),
+   then the zones' swept-path check of that command against the LiDAR's sector
+   scan (slowed, or a safety stop, when the predicted footprint meets a point);
    no fresh answer by the timeout, a malformed or non-finite one -> stop (0, 0);
 7. one 0x111 through ``ScoutBaseDriver.set_motion`` (every period, well inside the
    base's 500 ms protection);
@@ -70,7 +72,7 @@ STREAM_ADDRESS = "SHROV"
 MODES = ("INIT", "HP", "SAFE", "STALE", "STOP")
 SAMPLES = 100_000  # bounded rings for the percentiles (~3 h at 100 ms)
 TELEMETRY_COLUMNS = ("t_s", "mode", "zone", "d_right", "d_front", "d_left", "v_req", "omega_req",
-                     "v_applied", "omega_applied", "v_meas", "fresh", "node_us")
+                     "v_applied", "omega_applied", "v_meas", "fresh", "node_us", "path", "contact_s")
 COMMANDS = ("ack", "status", "help")
 
 
@@ -200,6 +202,8 @@ class RoverSafe(Component):
         self.commands_sent = 0
         self.commands_refused = 0
         self.stop_latency: list[dict[str, Any]] = []
+        self.path_periods = {"clear": 0, "slowed": 0, "blocked": 0}
+        self.path_stops = 0
         self.node_ns: deque[int] = deque(maxlen=SAMPLES)
         self.cpu_ns: deque[int] = deque(maxlen=SAMPLES)
         self.e2e: deque[int] = deque(maxlen=SAMPLES)
@@ -296,15 +300,25 @@ class RoverSafe(Component):
         if mode == "STALE":
             self.stale_periods += 1
         # unknown speed (no recent 0x221) counts as moving: the zones then stop rather than allow a rotation
-        v_meas = self.driver.measured[0] if self.driver.motion_fresh(now_ns) else math.inf
+        motion_fresh = self.driver.motion_fresh(now_ns)
+        v_meas = self.driver.measured[0] if motion_fresh else math.inf
+        w_meas = self.driver.measured[1] if motion_fresh else math.nan
         proposed = ans if fresh else (0.0, 0.0)
         zone = None
+        path, contact = "", math.nan
         if mode == "INIT":
             cmd = (0.0, 0.0)
         elif self.p.zones_enabled:
             was_latched = self.zones.latched
-            cmd, verdict = self.zones.certify(d, proposed, v_meas, now_ns)
+            cmd, verdict = self.zones.certify(d, proposed, v_meas, now_ns, scan=self.pre.scan(),
+                                              omega_measured=w_meas)
             zone = verdict.zone
+            if verdict.path != "off":
+                path = verdict.path
+                self.path_periods[path] += 1
+                self.path_stops += int(verdict.triggered and path == "blocked")
+            if verdict.contact_s is not None:
+                contact = verdict.contact_s
             if verdict.latched:
                 mode = "STOP"
             elif fresh and verdict.overridden:
@@ -345,7 +359,8 @@ class RoverSafe(Component):
                 "t_s": now_ns / 1e9, "mode": mode, "zone": "" if zone is None else zone.name,
                 "d_right": float(d[0]), "d_front": float(d[1]), "d_left": float(d[2]),
                 "v_req": v_req, "omega_req": w_req, "v_applied": applied[0], "omega_applied": applied[1],
-                "v_meas": v_shown, "fresh": int(fresh), "node_us": node / 1e3,
+                "v_meas": v_shown, "fresh": int(fresh), "node_us": node / 1e3, "path": path,
+                "contact_s": contact,
             })
         if self.uart is not None:
             self.port.write(stream_line(now_ns / 1e9, mode, zone, d, v_req, w_req, applied[0], applied[1], v_shown),
@@ -353,6 +368,8 @@ class RoverSafe(Component):
 
     def _safety_stop(self, now_ns: int, verdict, proposed, v_meas: float) -> None:
         rec = {"zone_front": verdict.front.name, "zone_lateral": verdict.lateral.name,
+               "cause": "path" if verdict.path == "blocked" else "zone",
+               "contact_s": None if verdict.contact_s is None else round(verdict.contact_s, 3),
                "d": [round(float(x), 3) for x in self.d], "v_requested": round(float(proposed[0]), 4),
                "v_measured": round(v_meas, 4) if math.isfinite(v_meas) else None}
         if len(self.stop_latency) < 100:
@@ -403,6 +420,8 @@ class RoverSafe(Component):
             "safety_stops": list(self.stop_latency),
             "acks": self.zones.acks,
             "stale_periods": self.stale_periods,
+            "path_periods": dict(self.path_periods),
+            "path_stops": self.path_stops,
             "answers_malformed": self.answers_malformed,
             "answers_invalid": self.answers_invalid,
             "answers_late": self.answers_late,

@@ -43,6 +43,15 @@ revolution, 100 ms at 10 Hz, old) whatever the phase of the 100 ms task against
 the rotation.  Lost packets are detected from the packet timestamps (a gap
 above 1.5 packet periods); a pass that a gap cut through is discarded, never
 reported from part of its points.
+
+Sector scan (beyond the paper).  Three bins leave the rover blind between them
+(2.5 to 42.5 deg and beyond 47.5 deg on each side): a box beside the path, or
+one the actor steers around, is not in d.  The same kept points are therefore
+also reduced into a full-circle scan of contiguous ``scan_sector_deg`` sectors
+(1 deg: 360 sectors, min horizontal range each, with the device time of the
+sector's sweep), streamed with the same complete-pass rule.  The safety zones
+use it to check the rover's predicted swept path (``safe_vm.rover.zones``); d
+stays the paper's 3-vector, and is what the rich VM's actor gets.
 """
 
 from __future__ import annotations
@@ -73,6 +82,7 @@ class LidarBinning:
     half_width_deg: float = 2.5
     min_range_m: float = 0.1  # closer returns are the rover itself or noise (velodyne_decoder's default)
     no_return_m: float = vlp16.MAX_RANGE_M
+    scan_sector_deg: float = 1.0  # the full-circle sector scan (0: off); must divide 360
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.sensor_height_m) and self.sensor_height_m > 0):
@@ -90,6 +100,11 @@ class LidarBinning:
         object.__setattr__(self, "bin_centres_deg", tuple(c))
         if not (0 <= self.min_range_m < self.no_return_m):
             raise ValueError("LidarBinning: need 0 <= min_range_m < no_return_m")
+        w = self.scan_sector_deg
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0 or (
+                w > 0 and (w < 0.2 or w > 10 or abs(360.0 / w - round(360.0 / w)) > 1e-9)):
+            raise ValueError(f"LidarBinning.scan_sector_deg: 0 (no sector scan) or a sector width in [0.2, 10] deg "
+                             f"that divides 360 (e.g. 0.5, 1, 2), got {w!r}")
 
     @classmethod
     def from_mapping(cls, m) -> "LidarBinning":
@@ -170,6 +185,129 @@ class LidarStats:
         return dict(self.__dict__)
 
 
+def _ccw(alpha_deg) -> np.ndarray:
+    """The sensor's clockwise azimuth -> the frame's counter-clockwise angle in (-180, 180]."""
+    return -(np.mod(np.asarray(alpha_deg, dtype=np.float64) + 180.0, 360.0) - 180.0)
+
+
+@dataclass(frozen=True)
+class Scan:
+    """The latest full-circle sector scan, in the LiDAR frame.
+
+    ``angles_deg`` sector centres counter-clockwise from x (the decoder's frame, like d's bins);
+    ``ranges_m`` the minimum horizontal range of the kept points of that sector's last complete pass
+    (``no_return_m`` when it held none) and ``point_angles_deg`` that nearest point's own angle (the centre
+    for an empty sector); ``stamp_us`` the device time (us since the top of the hour) of the
+    pass (of its nearest point; of the sweep for an empty sector), -1 before the first; ``sector_deg`` the
+    width; ``latest_us`` the device time of the newest packet fed.
+    """
+
+    angles_deg: np.ndarray
+    ranges_m: np.ndarray
+    point_angles_deg: np.ndarray
+    stamp_us: np.ndarray
+    sector_deg: float
+    no_return_m: float
+    latest_us: float
+
+    @property
+    def complete(self) -> bool:
+        return bool(np.all(self.stamp_us >= 0))
+
+    def ages_s(self, lag_s: float = 0.0) -> np.ndarray:
+        """Seconds from each sector's measurement to the newest packet, plus ``lag_s`` (packet to now)."""
+        age = np.mod(self.latest_us - self.stamp_us, vlp16.US_PER_HOUR) * 1e-6
+        return np.where(self.stamp_us >= 0, age, np.inf) + lag_s
+
+    def points(self, max_range_m: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
+        """(mask, xy) of the sectors with a return nearer than ``max_range_m``: xy (n, 2) of each one's nearest point."""
+        m = (self.ranges_m < self.no_return_m) & (self.ranges_m <= max_range_m) & (self.stamp_us >= 0)
+        a = np.deg2rad(self.point_angles_deg[m])
+        r = self.ranges_m[m]
+        return m, np.stack([r * np.cos(a), r * np.sin(a)], axis=1)
+
+
+class SectorScan:
+    """Streaming reduction of kept points into contiguous sectors of the sensor's clockwise azimuth.
+
+    Sector ``u`` of the unwrapped azimuth covers [u w, (u + 1) w) deg; it is complete once a point at or
+    beyond (u + 1) w has arrived, and then lands in slot u mod n.  Sectors the stream did not cover whole
+    (before the first packet, across a gap) keep their previous pass.
+    """
+
+    def __init__(self, sector_deg: float, no_return_m: float) -> None:
+        self.n = int(round(360.0 / sector_deg))
+        self.w = 360.0 / self.n
+        self.no_return_m = float(no_return_m)
+        self.ranges = np.full(self.n, self.no_return_m)
+        self.stamp = np.full(self.n, -1.0)
+        self.latest_us = -1.0
+        self.skipped = 0
+        self._done_u: int | None = None  # newest unwrapped sector index finalised
+        self._open: dict[int, tuple[float, float, float]] = {}  # sector -> (min range, stamp, alpha) of a pass
+        self._entered: dict[int, float] = {}  # sector -> device time the head entered it (unfinished passes)
+        # centres: alpha (clockwise) (j + 0.5) w -> counter-clockwise angle, folded into (-180, 180]
+        alpha_c = (np.arange(self.n) + 0.5) * self.w
+        self.angles_deg = _ccw(alpha_c)
+        self.point_angles = self.angles_deg.copy()
+
+    def restart(self) -> None:
+        self._open.clear()
+        self._entered.clear()
+
+    def consume(self, alpha_u: np.ndarray, horiz: np.ndarray, keep: np.ndarray, time_us: np.ndarray,
+                cover_from: float) -> None:
+        if len(alpha_u) == 0:
+            return
+        self.latest_us = float(time_us[-1])
+        u_all = np.floor(alpha_u / self.w).astype(np.int64)
+        # when the head entered each sector: an empty sector's time, whatever the chunking of the stream
+        enter = np.flatnonzero(np.concatenate([[True], u_all[1:] != u_all[:-1]]))
+        for uu, tt in zip(u_all[enter].tolist(), time_us[enter].tolist()):
+            self._entered.setdefault(uu, tt)
+        if keep.any():
+            u, h, t, a = u_all[keep], horiz[keep], time_us[keep], alpha_u[keep]
+            order = np.lexsort((h, u))  # by sector, nearest first
+            first = order[np.flatnonzero(np.concatenate([[True], u[order][1:] != u[order][:-1]]))]
+            for uu, hh, tt, aa in zip(u[first].tolist(), h[first].tolist(), t[first].tolist(), a[first].tolist()):
+                old = self._open.get(uu)
+                if old is None or hh < old[0]:
+                    self._open[uu] = (hh, tt, aa)
+        u_done = int(math.floor(float(alpha_u.max()) / self.w)) - 1
+        if self._done_u is None:
+            self._done_u = int(u_all[0]) - 1  # the sector the stream starts in is partial
+        if u_done <= self._done_u:
+            return
+        lo = max(self._done_u + 1, u_done - self.n + 1)  # only the newest revolution matters
+        us = np.arange(lo, u_done + 1)
+        covered = us * self.w >= cover_from - 1e-9
+        self.skipped += int((~covered).sum())
+        us = us[covered]
+        if len(us):
+            vals = np.full(len(us), self.no_return_m)
+            stamps = np.full(len(us), self.latest_us)
+            alphas = (us + 0.5) * self.w
+            for i, uu in enumerate(us.tolist()):
+                hit = self._open.get(uu)
+                if hit is not None:
+                    vals[i], stamps[i], alphas[i] = hit
+                else:
+                    stamps[i] = self._entered.get(uu, self.latest_us)
+            slots = np.mod(us, self.n)
+            self.ranges[slots] = vals
+            self.stamp[slots] = stamps
+            self.point_angles[slots] = _ccw(alphas)
+        self._done_u = u_done
+        for uu in [k for k in self._open if k <= u_done]:
+            del self._open[uu]
+        for uu in [k for k in self._entered if k <= u_done]:
+            del self._entered[uu]
+
+    def scan(self) -> Scan:
+        return Scan(self.angles_deg.copy(), self.ranges.copy(), self.point_angles.copy(), self.stamp.copy(), self.w,
+                    self.no_return_m, self.latest_us)
+
+
 class LidarPreprocessor:
     """Streaming VLP-16 -> d: ``feed(payloads)`` as packets arrive, ``reading()`` for the latest d."""
 
@@ -190,6 +328,8 @@ class LidarPreprocessor:
         self._last_ts: int | None = None
         self._cover_from = math.inf  # unwrapped azimuth (deg) since which the stream has no gap
         self.stats = LidarStats()
+        self.sectors = (SectorScan(binning.scan_sector_deg, binning.no_return_m) if binning.scan_sector_deg > 0
+                        else None)
 
     # --- input ----------------------------------------------------------------------------------------------
     def feed(self, payloads: Iterable[bytes]) -> int:
@@ -243,20 +383,24 @@ class LidarPreprocessor:
         start = 0
         for bi in (int(x) for x in breaks):
             if bi > start:
-                self._consume(alpha_u, horiz, keep, start, bi, int(ts[bi - 1]))
+                self._consume(alpha_u, horiz, keep, start, bi, int(ts[bi - 1]), pts.time_us)
             self._restart(float(alpha_u[bi * vlp16.POINTS_PER_PACKET]))
             start = bi
-        self._consume(alpha_u, horiz, keep, start, n, int(ts[n - 1]))
+        self._consume(alpha_u, horiz, keep, start, n, int(ts[n - 1]), pts.time_us)
         return n
 
     def _restart(self, alpha_u: float) -> None:
         for op in self._open:
             op.clear()
+        if self.sectors is not None:
+            self.sectors.restart()
         self._cover_from = alpha_u
 
-    def _consume(self, alpha_u, horiz, keep, p0: int, p1: int, stamp: int) -> None:
+    def _consume(self, alpha_u, horiz, keep, p0: int, p1: int, stamp: int, time_us) -> None:
         sl = slice(p0 * vlp16.POINTS_PER_PACKET, p1 * vlp16.POINTS_PER_PACKET)
         a, h, kp = alpha_u[sl], horiz[sl], keep[sl]
+        if self.sectors is not None:
+            self.sectors.consume(a, h, kp, time_us[sl], self._cover_from)
         a_max = float(a.max())
         for i, s in enumerate(self._start):
             rel = a - s
@@ -295,6 +439,10 @@ class LidarPreprocessor:
     @property
     def d(self) -> np.ndarray:
         return self._d.copy()
+
+    def scan(self) -> Scan | None:
+        """The latest sector scan (None when ``scan_sector_deg`` is 0)."""
+        return None if self.sectors is None else self.sectors.scan()
 
 
 def prepare_socket(sock, rcvbuf_bytes: int = 1 << 20) -> int:
@@ -338,5 +486,6 @@ def drain(sock, max_datagrams: int = 4096, bufsize: int = 2048) -> list[bytes]:
     return out
 
 
-__all__ = ["BIN_CENTRES_DEG", "LidarBinning", "LidarPreprocessor", "LidarReading", "LidarStats", "angle_offset_deg",
+__all__ = ["BIN_CENTRES_DEG", "LidarBinning", "LidarPreprocessor", "LidarReading", "LidarStats", "Scan", "SectorScan",
+           "angle_offset_deg",
            "bin_distances", "drain", "keep_mask", "prepare_socket"]

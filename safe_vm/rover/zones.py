@@ -85,14 +85,49 @@ Three refinements the paper leaves open:
 
 The stop is latched: until ``acknowledge`` every command is (0, 0).  An
 acknowledgement while still in Z3 with a forward request latches again at once.
+
+The swept-path check (``path_check``, beyond the paper)
+-------------------------------------------------------
+Three rays leave blind spots: the lateral bins end at 47.5 deg and nothing
+looks between 2.5 and 42.5 deg on either side.  The fault campaign
+(``simplex-hil experiment rover-campaign``) found the collisions that remain
+with the d-zones alone all there: a thrown box the actor steers around and
+then clips with the body's side, boxes by the walls met at <= 1 m/s, a frozen
+output turning into a wall.  So when the LiDAR's full-circle sector scan is
+available (``safe_vm.rover.lidar.Scan``, 1 deg sectors, the nearest kept point
+of each), the command the d-zones let through is also checked against it:
+
+1. Every sector's point is moved into the rover's present frame by the motion
+   since its measurement (deskewing with the measured (v, omega) of 0x221 over
+   its age, at most one revolution, plus ``scan_lag_s`` for the packet's trip).
+2. The rover's motion is predicted from its measured (v, omega): the command
+   is held for ``reaction_s`` (the period until the next command can change it,
+   plus the base's pick-up), then the next period stops it; speed and yaw rate
+   follow the base's first-order loops (``speed_tau_s``, ``yaw_tau_s``) limited
+   to ``decel_mps2`` (below the floor's sliding friction, so the prediction
+   never brakes harder than the floor) and ``accel_mps2``.
+3. The footprint (``overhang_m`` x ``half_width_m`` each way from the LiDAR),
+   inflated by ``path_margin_m`` plus the sector's angular width at the point's
+   range, is swept along the predicted poses (every ``path_dt_s``); a point
+   inside it at any pose means the command ends in a contact.
+4. If it does, the same path at lower speed (``path_scales`` of v and omega:
+   shorter reaction and braking) is tried; the first that is clear is applied
+   (action "slowed"); when none is, the safety stop is latched as in Z3 (the
+   verdict's ``path`` says "blocked").
+
+With the base's feedback missing (no fresh 0x221) the prediction starts from
+``unknown_speed_mps`` (the Scout Mini's top speed).  A stop command (0, 0) is
+never checked: nothing better is left to do.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from enum import IntEnum
 from typing import Any, Mapping, Sequence
+
+import numpy as np
 
 
 class Zone(IntEnum):
@@ -137,6 +172,18 @@ class ZoneConfig:
     rotate_in_place: bool = True
     rotation_clearance_m: float = 0.55
     moving_mps: float = 0.05
+    # the swept-path check over the LiDAR's sector scan (module docstring, last section)
+    path_check: bool = True
+    path_margin_m: float = 0.05
+    reaction_s: float = 0.12  # the command holds one 100 ms period, + 20 ms for the base to act on the next
+    scan_lag_s: float = 0.01  # newest packet -> the period's read (the world sends every 10 ms)
+    speed_tau_s: float = 0.2  # the base's speed loop (world: plants.rover.vehicle tau_v)
+    yaw_tau_s: float = 0.1  # ... and yaw loop (tau_omega)
+    decel_mps2: float = 2.2  # below the floor's sliding deceleration (mu_kinetic g = 2.45 m/s^2)
+    accel_mps2: float = 1.5  # the drive's acceleration limit (accel_max)
+    path_dt_s: float = 0.02
+    path_scales: tuple[float, ...] = (0.75, 0.5, 0.25)
+    unknown_speed_mps: float = 3.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "front_m", _triple("front_m", self.front_m))
@@ -158,12 +205,27 @@ class ZoneConfig:
             raise ValueError(f"ZoneConfig.omega_caps_radps: two yaw rates Z1 >= Z2 >= 0 rad/s, "
                              f"got {self.omega_caps_radps!r}")
         object.__setattr__(self, "omega_caps_radps", wcaps)
+        try:
+            scales = tuple(float(x) for x in self.path_scales)
+        except (TypeError, ValueError):
+            raise ValueError(f"ZoneConfig.path_scales: fractions of the command to try, got {self.path_scales!r}") from None
+        if not all(math.isfinite(x) and 0 < x < 1 for x in scales) or list(scales) != sorted(scales, reverse=True):
+            raise ValueError(f"ZoneConfig.path_scales: decreasing fractions in (0, 1), e.g. [0.75, 0.5, 0.25], "
+                             f"got {self.path_scales!r}")
+        object.__setattr__(self, "path_scales", scales)
+        for name in ("speed_tau_s", "yaw_tau_s", "decel_mps2", "accel_mps2", "path_dt_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"ZoneConfig.{name}: a finite number > 0, got {v!r}")
+        if self.path_dt_s > 0.1:
+            raise ValueError(f"ZoneConfig.path_dt_s: at most 0.1 s (the swept footprint is sampled at it), "
+                             f"got {self.path_dt_s!r}")
         for name in ("rotation_clearance_m", "moving_mps", "overhang_m", "half_width_m", "side_hit_deg",
-                     "front_hit_deg"):
+                     "front_hit_deg", "path_margin_m", "reaction_s", "scan_lag_s", "unknown_speed_mps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"ZoneConfig.{name}: a finite number >= 0, got {v!r}")
-        for name in ("allow_reverse", "rotate_in_place", "corner_check"):
+        for name in ("allow_reverse", "rotate_in_place", "corner_check", "path_check"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"ZoneConfig.{name}: true or false, got {getattr(self, name)!r}")
 
@@ -241,6 +303,104 @@ def classify(d: Sequence[float], cfg: ZoneConfig) -> tuple[Zone, Zone, Zone]:
     return Zone(max(zf, zl)), zf, zl
 
 
+def predict_poses(v0: float, w0: float, command: Sequence[float], cfg: ZoneConfig,
+                  t_max_s: float = 6.0) -> np.ndarray:
+    """Predicted poses (k, 3) = (x, y, heading) in the present rover frame, every ``path_dt_s`` from now.
+
+    From the measured (v0, w0): ``command`` held for ``reaction_s``, then (0, 0), through the base's
+    first-order speed and yaw loops with the acceleration limits of ``cfg``; ends at rest (or ``t_max_s``).
+    """
+    vc, wc = float(command[0]), float(command[1])
+    v, w = float(v0), float(w0)
+    dt = cfg.path_dt_s
+    kv, kw = math.exp(-dt / cfg.speed_tau_s), math.exp(-dt / cfg.yaw_tau_s)
+    x = y = th = 0.0
+    out = [(0.0, 0.0, 0.0)]
+    t = 0.0
+    while t < t_max_s:
+        tv, tw = (vc, wc) if t < cfg.reaction_s else (0.0, 0.0)
+        # the first-order loops stepped exactly (exponential), the speed change limited by the accelerations
+        v1 = tv + (v - tv) * kv
+        if abs(v) <= abs(tv) or (v > 0) != (tv > 0) and tv != 0.0:
+            v1 = min(v1, v + cfg.accel_mps2 * dt) if v1 > v else max(v1, v - cfg.accel_mps2 * dt)
+        else:
+            v1 = max(v1, v - cfg.decel_mps2 * dt) if v1 < v else min(v1, v + cfg.decel_mps2 * dt)
+        w1 = tw + (w - tw) * kw
+        vm, wm = 0.5 * (v + v1), 0.5 * (w + w1)
+        thm = th + 0.5 * wm * dt
+        x += vm * math.cos(thm) * dt
+        y += vm * math.sin(thm) * dt
+        th += wm * dt
+        v, w = v1, w1
+        t += dt
+        out.append((x, y, th))
+        if t >= cfg.reaction_s and abs(v) < 1e-3 and abs(w) < 1e-3:
+            break  # what is left of the exponential tail: under v tau = 0.2 mm
+    return np.array(out)
+
+
+def deskew(xy: np.ndarray, ages_s: np.ndarray, v: float, w: float) -> np.ndarray:
+    """Points measured ``ages_s`` ago -> the present rover frame, the rover having moved at (v, w) since."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    ages = np.asarray(ages_s, dtype=np.float64)
+    dth = w * ages
+    small = np.abs(dth) < 1e-9
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dx = np.where(small, v * ages, v * np.sin(dth) / np.where(small, 1.0, w))
+        dy = np.where(small, 0.5 * v * w * ages ** 2, v * (1.0 - np.cos(dth)) / np.where(small, 1.0, w))
+    px, py = xy[:, 0] - dx, xy[:, 1] - dy
+    c, s = np.cos(dth), np.sin(dth)
+    return np.stack([c * px + s * py, -s * px + c * py], axis=1)
+
+
+def first_contact(poses: np.ndarray, xy: np.ndarray, inflate: np.ndarray, cfg: ZoneConfig) -> int:
+    """Index of the first pose whose inflated footprint holds a point, -1 when none does."""
+    if len(xy) == 0:
+        return -1
+    px, py, th = poses[:, 0:1], poses[:, 1:2], poses[:, 2:3]
+    rx, ry = xy[None, :, 0] - px, xy[None, :, 1] - py
+    c, s = np.cos(th), np.sin(th)
+    qx, qy = c * rx + s * ry, -s * rx + c * ry
+    e = inflate[None, :]
+    inside = (np.abs(qx) <= cfg.overhang_m + e) & (np.abs(qy) <= cfg.half_width_m + e)
+    hits = np.flatnonzero(inside.any(axis=1))
+    return int(hits[0]) if len(hits) else -1
+
+
+@dataclass(frozen=True)
+class PathObstacles:
+    """Scan points in the present rover frame, with the footprint inflation each one needs."""
+
+    xy: np.ndarray
+    inflate: np.ndarray
+
+    @classmethod
+    def from_scan(cls, scan: Any, v: float, w: float, cfg: ZoneConfig, max_range_m: float = 6.0) -> "PathObstacles":
+        """From a ``safe_vm.rover.lidar.Scan`` (or anything with its ``points``, ``ages_s``, ``sector_deg``)."""
+        mask, xy = scan.points(max_range_m)
+        ages = scan.ages_s(cfg.scan_lag_s)[mask]
+        ok = np.isfinite(ages)
+        xy, ages = xy[ok], ages[ok]
+        xy = deskew(xy, ages, v, w)
+        r = np.hypot(xy[:, 0], xy[:, 1])
+        inflate = cfg.path_margin_m + r * math.sin(math.radians(float(scan.sector_deg)) / 2.0)
+        return cls(xy, inflate)
+
+
+def path_verdict(obstacles: PathObstacles, command: tuple[float, float], v0: float, w0: float,
+                 cfg: ZoneConfig) -> tuple[str, tuple[float, float], float | None]:
+    """("clear" | "slowed" | "blocked", the command to apply, predicted seconds to contact of ``command``)."""
+    contact = None
+    for i, k in enumerate((1.0, *cfg.path_scales)):
+        cand = (command[0] * k, command[1] * k)
+        hit = first_contact(predict_poses(v0, w0, cand, cfg), obstacles.xy, obstacles.inflate, cfg)
+        if hit < 0:
+            return ("clear" if i == 0 else "slowed"), cand, contact
+        if i == 0:
+            contact = hit * cfg.path_dt_s
+    return "blocked", (0.0, 0.0), contact
+
+
 @dataclass(frozen=True)
 class ZoneVerdict:
     """What ``certify`` decided: the zone, whether the HP output passed, and why not."""
@@ -248,9 +408,11 @@ class ZoneVerdict:
     zone: Zone
     front: Zone
     lateral: Zone
-    action: str  # "pass" | "capped" | "rotate_only" | "stop" (latched now) | "stopped" (latched before) | "invalid"
+    action: str  # "pass" | "capped" | "slowed" | "rotate_only" | "stop" (latched now) | "stopped" | "invalid"
     cap_mps: float | None = None
     latched: bool = False
+    path: str = "off"  # the swept-path check: "off" (no scan / disabled / not run), "clear", "slowed", "blocked"
+    contact_s: float | None = None  # predicted time to contact of the command before the path check changed it
 
     @property
     def triggered(self) -> bool:
@@ -274,12 +436,39 @@ class SafetyZones:
         self.acks = 0
 
     def certify(self, d: Sequence[float], proposed: Sequence[float], v_measured: float = 0.0,
-                now_ns: int = 0) -> tuple[tuple[float, float], ZoneVerdict]:
+                now_ns: int = 0, *, scan: Any = None,
+                omega_measured: float = math.nan) -> tuple[tuple[float, float], ZoneVerdict]:
         """The command to apply for the HP's ``proposed`` (v m/s, omega rad/s) at distances ``d``.
 
-        ``v_measured``: the base's reported forward speed (0x221), for the Z3 motion test.
+        ``v_measured``, ``omega_measured``: the base's reported motion (0x221; inf / NaN when unknown), for
+        the Z3 motion test and the swept-path check; ``scan``: the LiDAR's sector scan
+        (``safe_vm.rover.lidar.Scan``) for the swept-path check (None: d only, as in the paper).
         A non-finite proposal is no command at all: (0, 0), ``action`` "invalid" (not latched).
         """
+        cmd, verdict = self._certify_d(d, proposed, v_measured, now_ns)
+        cfg = self.config
+        if (not cfg.path_check or scan is None or verdict.latched or verdict.action == "invalid"
+                or cmd == (0.0, 0.0)):
+            return cmd, verdict
+        vm = float(v_measured)
+        v0 = vm if math.isfinite(vm) else cfg.unknown_speed_mps
+        wm = float(omega_measured)
+        w0 = wm if math.isfinite(wm) else cmd[1]
+        obstacles = PathObstacles.from_scan(scan, v0, w0, cfg)
+        path, cmd2, contact = path_verdict(obstacles, cmd, v0, w0, cfg)
+        if path == "clear":
+            return cmd, replace(verdict, path="clear")
+        if path == "slowed":
+            return cmd2, replace(verdict, action="slowed", path="slowed", contact_s=contact)
+        self.latched = True
+        self.latched_at_ns = int(now_ns)
+        self.stops += 1
+        return (0.0, 0.0), replace(verdict, action="stop", cap_mps=0.0, latched=True, path="blocked",
+                                   contact_s=contact)
+
+    def _certify_d(self, d: Sequence[float], proposed: Sequence[float], v_measured: float,
+                   now_ns: int) -> tuple[tuple[float, float], ZoneVerdict]:
+        """The paper's zones on d alone."""
         cfg = self.config
         zone, zf, zl = classify(d, cfg)
         if self.latched:
@@ -322,4 +511,5 @@ class SafetyZones:
         return True
 
 
-__all__ = ["ZONE_NAMES", "SafetyZones", "Zone", "ZoneConfig", "ZoneVerdict", "classify", "corner_distances"]
+__all__ = ["ZONE_NAMES", "PathObstacles", "SafetyZones", "Zone", "ZoneConfig", "ZoneVerdict", "classify",
+           "corner_distances", "deskew", "first_contact", "path_verdict", "predict_poses"]

@@ -240,3 +240,54 @@ def test_drain_reads_every_waiting_datagram_in_order():
     assert drain(rx) == [p.payload for p in pk[30:]]
     assert drain(rx) == []
     rx.close()
+
+
+# --- the full-circle sector scan -----------------------------------------------------------------------------------
+
+def test_sector_scan_holds_the_nearest_point_of_every_sector():
+    walls = [[-5, 1.0, 9, 1.0], [-5, -1.2, 9, -1.2], [9, -1.2, 9, 1.0], [-5, -1.2, -5, 1.0]]
+    box = [1.5, -0.6, 0.0, 0.3, 0.3, 0.3]  # x 1.35..1.65, y -0.75..-0.45
+    sc = run(Geometry(walls=walls, wall_height=2.0, boxes=[box]), seconds=0.35).scan()
+    assert sc.complete and len(sc.ranges_m) == 360 and sc.sector_deg == 1.0
+    m, xy = sc.points()
+    assert m.all()  # closed room: every sector has a return
+    x, y = xy[:, 0], xy[:, 1]
+    on_wall = (np.abs(y - 1.0) < 0.003) | (np.abs(y + 1.2) < 0.003) | (np.abs(x - 9) < 0.003) | (np.abs(x + 5) < 0.003)
+    on_box = (np.abs(x - 1.35) < 0.003) & (y < -0.445) & (y > -0.755) | (np.abs(y + 0.45) < 0.003) & (x > 1.345) & (x < 1.655)
+    assert np.all(on_wall | on_box)  # every nearest point is a real surface point (its own angle, not the centre)
+    assert on_box.sum() >= 15  # the box spans ~ 23 deg seen from the origin
+    # the box shadows the wall behind it, and the three d bins miss it entirely (it sits at -17..-29 deg)
+    assert np.all(run(Geometry(walls=walls, wall_height=2.0, boxes=[box]), seconds=0.35).reading().d > 1.3)
+    # centres: counter-clockwise, sector 0 just right of straight ahead
+    assert sc.angles_deg[0] == -0.5 and sc.angles_deg[90] == -90.5 and sc.angles_deg[359] == 0.5
+
+
+@pytest.mark.parametrize("chunk_ns", [P, 7_000_000, 100_000_000])
+def test_sector_scan_does_not_depend_on_chunking_and_ages_follow_the_sweep(chunk_ns):
+    g = Geometry(walls=[[-5, 1.0, 9, 1.0], [-5, -1.2, 9, -1.2], [9, -1.2, 9, 1.0]], wall_height=2.0)
+    ref = run(g, seconds=0.35, chunk_ns=350_000_000).scan()
+    sc = run(g, seconds=0.35, chunk_ns=chunk_ns).scan()
+    np.testing.assert_array_equal(sc.ranges_m, ref.ranges_m)
+    np.testing.assert_array_equal(sc.stamp_us, ref.stamp_us)
+    ages = sc.ages_s()
+    # one revolution: every sector measured within the last 100 ms (+ a packet), the newest about 0 old
+    assert ages.max() <= 0.1 + 2 * P * 1e-9 and ages.min() < 2 * P * 1e-9
+    assert sc.ages_s(0.01).min() == pytest.approx(ages.min() + 0.01)
+
+
+def test_sector_scan_keeps_the_previous_pass_across_a_gap_and_can_be_off():
+    g = Geometry(walls=[facing_wall(3.0, 0.0)], wall_height=2.0)
+    sc = LidarScanner(g, H)
+    pk = sc.packets_between(0, 300_000_000, (0, 0, 0))
+    pp = LidarPreprocessor(LidarBinning(sensor_height_m=H))
+    k0 = 200_000_000 // P
+    pp.feed(p.payload for p in pk[:k0 - 2])
+    before = pp.scan()
+    pp.feed(p.payload for p in pk[k0 + 3:k0 + 10])  # 5 packets lost around azimuth 0
+    after = pp.scan()
+    front = np.abs(after.angles_deg) < 1.0
+    np.testing.assert_array_equal(after.stamp_us[front], before.stamp_us[front])  # not refreshed from a cut pass
+    assert pp.sectors.skipped > 0
+    assert LidarPreprocessor(LidarBinning(sensor_height_m=H, scan_sector_deg=0)).scan() is None
+    with pytest.raises(ValueError, match="divides 360"):
+        LidarBinning(sensor_height_m=H, scan_sector_deg=0.7)

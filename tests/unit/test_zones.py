@@ -240,3 +240,178 @@ def test_yaw_rate_caps_in_z1_z2_and_for_rotation_in_z3():
     assert (v, w, ver.action) == (0.8, -1.0, "capped")
     assert z.certify(d(front=0.9), (0.0, 2.0))[0] == (0.0, 1.0)  # rotation in place, capped
     assert z.certify(d(front=3.0), (0.8, 0.9))[1].action == "pass"  # the actor's normal range passes
+
+
+# --- the swept-path check over the sector scan -----------------------------------------------------------------
+
+from safe_vm.rover.lidar import Scan  # noqa: E402
+from safe_vm.rover.zones import PathObstacles, deskew, first_contact, path_verdict, predict_poses  # noqa: E402
+
+
+def scan_from(segments, pose=(0.0, 0.0, 0.0), ages_s=0.0, sector_deg=1.0, step_deg=0.2, max_range=100.0):
+    """A 2D sector scan of ``segments`` seen from ``pose``: rays every ``step_deg``, nearest per sector.
+
+    Independent of the VLP-16 chain (plants.rover.collision.ray_cast); every sector ``ages_s`` old.
+    """
+    n = int(round(360 / sector_deg))
+    rel = np.arange(0.0, 360.0, step_deg) + step_deg / 2 - 180.0  # CCW angles in the rover frame
+    r = C.ray_cast(pose[:2], np.radians(rel) + pose[2], segments, max_range)
+    sector = np.floor(np.mod(-rel, 360.0) / sector_deg).astype(int)  # the sensor's clockwise sectors
+    ranges = np.full(n, max_range)
+    angles = -(np.mod((np.arange(n) + 0.5) * sector_deg + 180.0, 360.0) - 180.0)
+    pt_angles = angles.copy()
+    for j in range(n):
+        sel = sector == j
+        if sel.any() and r[sel].min() < max_range:
+            k = np.flatnonzero(sel)[np.argmin(r[sel])]
+            ranges[j], pt_angles[j] = r[k], rel[k]
+    latest = 1_000_000.0
+    return Scan(angles, ranges, pt_angles, np.full(n, latest - ages_s * 1e6), sector_deg, max_range, latest)
+
+
+def box_segments(cx, cy, half):
+    c = [(cx - half, cy - half), (cx + half, cy - half), (cx + half, cy + half), (cx - half, cy + half)]
+    return np.array([[c[i], c[(i + 1) % 4]] for i in range(4)])
+
+
+def test_predicted_stop_matches_the_closed_form_with_a_constant_deceleration():
+    cfg = ZoneConfig(speed_tau_s=1e-4, decel_mps2=2.0, reaction_s=0.12, path_dt_s=0.001)
+    poses = predict_poses(1.0, 0.0, (1.0, 0.0), cfg)
+    assert poses[-1, 0] == pytest.approx(1.0 * 0.12 + 1.0 ** 2 / (2 * 2.0), abs=0.003)
+    assert np.allclose(poses[:, 1:], 0.0)
+    # a constant arc: omega / v fixed while the command holds and both loops decay together
+    cfg = ZoneConfig(speed_tau_s=0.2, yaw_tau_s=0.2, decel_mps2=50.0, accel_mps2=50.0, reaction_s=5.0,
+                     path_dt_s=0.001)
+    poses = predict_poses(0.5, 0.5, (0.5, 0.5), cfg, t_max_s=2.0)
+    radius = np.hypot(poses[:, 0], poses[:, 1] - 1.0)  # centre (0, 1), radius v / omega = 1 m
+    assert np.allclose(radius, 1.0, atol=2e-3)
+
+
+def test_predicted_stop_is_never_shorter_than_the_worlds_braking():
+    # the prediction brakes at most at decel_mps2 < the floor's sliding deceleration: conservative
+    for v in (0.5, 1.0, 1.5, 3.0):
+        travel = predict_poses(v, 0.0, (v, 0.0), CFG)[-1, 0]
+        assert travel >= V.stopping_distance(v, CFG.reaction_s) - 1e-3, v
+
+
+def test_deskew_closed_forms():
+    # straight at 1 m/s: a point 2 m ahead seen 0.1 s ago is 1.9 m ahead now
+    np.testing.assert_allclose(deskew([[2.0, 0.0]], [0.1], 1.0, 0.0), [[1.9, 0.0]], atol=1e-12)
+    # turned left in place by 0.1 rad: the point appears 0.1 rad to the right
+    p = deskew([[1.0, 0.0]], [0.1], 0.0, 1.0)[0]
+    assert math.atan2(p[1], p[0]) == pytest.approx(-0.1) and math.hypot(*p) == pytest.approx(1.0)
+    # on an arc of radius 1 by a quarter turn: the arc's centre (0, 1) is at (-1, 0) of the new frame
+    p = deskew([[0.0, 1.0]], [math.pi / 2], 1.0, 1.0)[0]
+    np.testing.assert_allclose(p, [0.0, 1.0], atol=1e-12)  # the centre stays where it was relative to the rover
+    q = deskew([[0.0, 0.0]], [math.pi / 2], 1.0, 1.0)[0]
+    np.testing.assert_allclose(q, [-1.0, 1.0], atol=1e-12)  # the old origin: behind and to the left
+
+
+def test_first_contact_of_the_inflated_footprint():
+    poses = np.array([[0.0, 0.0, 0.0], [0.5, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    pts = np.array([[1.2, 0.0]])
+    assert first_contact(poses, pts, np.array([0.0]), CFG) == 2  # front at 1.31 passes 1.2
+    assert first_contact(poses, np.array([[1.2, 0.35]]), np.array([0.0]), CFG) == -1  # beside the lane
+    assert first_contact(poses, np.array([[1.2, 0.35]]), np.array([0.06]), CFG) == 2  # ... within the margin
+    assert first_contact(poses, np.zeros((0, 2)), np.zeros(0), CFG) == -1
+
+
+def test_blind_spot_box_is_invisible_to_d_but_blocks_the_path():
+    box = box_segments(0.7, 0.45, 0.1)  # x 0.6..0.8, y 0.35..0.55: 24..42 deg, the left bin sees one corner
+    sc = scan_from(box)
+    dd = lidar_distances(C.SegmentSet(box), (0.0, 0.0, 0.0), TaskConfig())
+    assert classify(dd, CFG)[0] is Zone.Z2  # to d it is lateral Z2: 1 m/s and 1 rad/s pass
+    # straight ahead the lane is clear (the box's near edge at y = 0.35 > half width + margin)
+    (v, w), ver = SafetyZones().certify(dd, (1.0, 0.0), v_measured=1.0, omega_measured=0.0, scan=sc)
+    assert (v, w, ver.path) == (1.0, 0.0, "clear")
+    # turning left into it at 1 m/s cannot be made safe: stop, latched
+    z = SafetyZones()
+    (v, w), ver = z.certify(dd, (1.0, 1.0), v_measured=1.0, omega_measured=1.0, scan=sc)
+    assert (v, w, ver.action, ver.path, z.latched) == (0.0, 0.0, "stop", "blocked", True)
+    assert 0 < ver.contact_s < 1.0
+    # without the scan (the paper's d only) the same command passes
+    assert SafetyZones().certify(dd, (1.0, 1.0), v_measured=1.0)[1].action == "pass"
+    # and with the check disabled
+    off = SafetyZones(ZoneConfig(path_check=False))
+    assert off.certify(dd, (1.0, 1.0), v_measured=1.0, scan=sc)[1].path == "off"
+    # a little farther away the same turn only needs to be slower
+    box = box_segments(0.75, 0.5, 0.1)
+    dd = lidar_distances(C.SegmentSet(box), (0.0, 0.0, 0.0), TaskConfig())
+    (v, w), ver = SafetyZones().certify(dd, (1.0, 1.0), v_measured=1.0, omega_measured=1.0, scan=scan_from(box))
+    assert ver.action == "slowed" and v < 1.0 and w / v == pytest.approx(1.0) and not ver.latched
+
+
+def test_a_slower_command_on_the_same_path_is_applied_when_it_is_clear():
+    wall = np.array([[[1.5, -5.0], [1.5, 5.0]]])  # 1.19 m ahead of the bumper, d_0 1.5 (Z2)
+    sc = scan_from(wall)
+    dd = lidar_distances(C.SegmentSet(wall), (0.0, 0.0, 0.0), TaskConfig())
+    # standing, the actor asks 1 m/s (the Z2 cap): reaction + braking from 1 m/s fits, clear
+    assert SafetyZones().certify(dd, (1.0, 0.0), v_measured=0.0, omega_measured=0.0, scan=sc)[1].path == "clear"
+    cfg = ZoneConfig(reaction_s=1.3)  # a slow base: 1 m/s for 1.3 s would reach the wall, 0.75 m/s does not
+    (v, w), ver = SafetyZones(cfg).certify(dd, (1.0, 0.0), v_measured=0.0, omega_measured=0.0, scan=sc)
+    assert ver.action == "slowed" and ver.path == "slowed" and v < 1.0 and not ver.latched
+
+
+def test_deskewing_uses_the_points_age():
+    wall = np.array([[[1.6, -5.0], [1.6, 5.0]]])
+    dd = (FAR, 3.0, FAR)  # Z1: the 1.5 m/s cap lets 1.5 pass
+    fresh = scan_from(wall)
+    old = scan_from(wall, ages_s=0.5)  # seen 0.5 s ago: the rover at 1.5 m/s is 0.75 m closer by now
+    assert SafetyZones().certify(dd, (1.5, 0.0), v_measured=1.5, omega_measured=0.0, scan=fresh)[1].path == "clear"
+    assert SafetyZones().certify(dd, (1.5, 0.0), v_measured=1.5, omega_measured=0.0, scan=old)[1].path == "blocked"
+
+
+def test_unknown_base_speed_is_predicted_at_the_top_speed():
+    wall = np.array([[[1.8, -5.0], [1.8, 5.0]]])
+    sc = scan_from(wall)
+    dd = (FAR, 3.0, FAR)
+    assert SafetyZones().certify(dd, (0.5, 0.0), v_measured=0.5, scan=sc)[1].path == "clear"
+    assert SafetyZones().certify(dd, (0.5, 0.0), v_measured=math.inf, scan=sc)[1].path == "blocked"
+
+
+def drive_with_scan(segments, pose0, command, cfg=CFG, t_max=6.0, age_s=0.1):
+    """Closed loop with the world's vehicle model: every 100 ms the zones get d and a scan ``age_s`` old."""
+    segs = C.SegmentSet(segments)
+    task = TaskConfig()
+    zones = SafetyZones(cfg)
+    s = (*pose0, command[0], command[1])
+    hist = [(0.0, s)]
+    t, next_p, u, touched = 0.0, 0.0, tuple(command), False
+    while t < t_max:
+        if t >= next_p - 1e-9:
+            past = [x for (tt, x) in hist if tt <= t - age_s + 1e-9]
+            seen = past[-1] if past else hist[0][1]
+            dd = lidar_distances(segs, seen[:3], task)
+            sc = scan_from(segments, seen[:3], ages_s=age_s)
+            u, _ = zones.certify(dd, command, v_measured=s[3], omega_measured=s[4], scan=sc)
+            next_p += PERIOD
+        s = V.step(s, u, DT)
+        t += DT
+        hist.append((t, s))
+        touched = touched or C.clearance(s[:3], segments) == 0.0
+        if zones.latched and abs(s[3]) < 1e-4 and abs(s[4]) < 1e-4:
+            break
+    return touched, zones, C.clearance(s[:3], segments)
+
+
+@pytest.mark.parametrize("box,command", [((1.3, 0.75, 0.2), (1.0, 0.6)), ((1.0, 0.8, 0.15), (1.0, 1.0)),
+                                         ((0.9, 0.7, 0.15), (1.0, 1.0)), ((1.5, 1.0, 0.2), (1.0, 0.6))])
+def test_turning_into_a_blind_spot_box_stops_short_in_closed_loop(box, command):
+    box = box_segments(*box)
+    touched, zones, gap = drive_with_scan(box, (0.0, 0.0, 0.0), command)
+    assert not touched and zones.latched and gap > 0.05
+    # the paper's zones alone (no scan) drive into it
+    touched_d, _, _ = drive_with_scan(box, (0.0, 0.0, 0.0), command, ZoneConfig(path_check=False))
+    assert touched_d
+
+
+def test_an_arc_that_clears_the_box_is_not_stopped():
+    touched, zones, gap = drive_with_scan(box_segments(1.5, 1.0, 0.2), (0.0, 0.0, 0.0), (0.6, 1.0), t_max=3.0)
+    assert not touched and not zones.latched and zones.stops == 0 and gap > 0.5
+
+
+def test_side_swipe_of_a_box_beside_the_body_is_prevented():
+    box = box_segments(0.1, 0.62, 0.15)  # beside the left side, 0.18 m from it: outside every d bin
+    touched, zones, _ = drive_with_scan(box, (0.0, 0.0, 0.0), (0.5, 1.0))
+    assert not touched
+    assert drive_with_scan(box, (0.0, 0.0, 0.0), (0.5, 1.0), ZoneConfig(path_check=False))[0]
