@@ -232,8 +232,12 @@ class SectorScan:
 
     Sector ``u`` of the unwrapped azimuth covers [u w, (u + 1) w) deg; it is complete once a point at or
     beyond (u + 1) w has arrived, and then lands in slot u mod n.  Sectors the stream did not cover whole
-    (before the first packet, across a gap) keep their previous pass.
+    (before the first packet, across a gap) keep their previous pass.  Vectorised: an unfinished sector
+    lives in its slot's ``_open_*`` entries (batches are cut to half a revolution, so two unfinished
+    sectors never share a slot).
     """
+
+    _NONE = np.iinfo(np.int64).min
 
     def __init__(self, sector_deg: float, no_return_m: float) -> None:
         self.n = int(round(360.0 / sector_deg))
@@ -244,64 +248,83 @@ class SectorScan:
         self.latest_us = -1.0
         self.skipped = 0
         self._done_u: int | None = None  # newest unwrapped sector index finalised
-        self._open: dict[int, tuple[float, float, float]] = {}  # sector -> (min range, stamp, alpha) of a pass
-        self._entered: dict[int, float] = {}  # sector -> device time the head entered it (unfinished passes)
+        # per slot: which unfinished sector it holds, the head's entry time, its nearest point so far
+        self._open_u = np.full(self.n, self._NONE, dtype=np.int64)
+        self._enter_t = np.zeros(self.n)
+        self._min_h = np.full(self.n, np.inf)
+        self._min_t = np.zeros(self.n)
+        self._min_a = np.zeros(self.n)
         # centres: alpha (clockwise) (j + 0.5) w -> counter-clockwise angle, folded into (-180, 180]
         alpha_c = (np.arange(self.n) + 0.5) * self.w
         self.angles_deg = _ccw(alpha_c)
         self.point_angles = self.angles_deg.copy()
 
     def restart(self) -> None:
-        self._open.clear()
-        self._entered.clear()
+        self._open_u[:] = self._NONE
 
     def consume(self, alpha_u: np.ndarray, horiz: np.ndarray, keep: np.ndarray, time_us: np.ndarray,
                 cover_from: float) -> None:
         if len(alpha_u) == 0:
             return
+        # cut into pieces of at most half a revolution (azimuth is non-decreasing up to the interpolation)
+        mono = np.maximum.accumulate(alpha_u)
+        edges = np.arange(mono[0] + 180.0, mono[-1], 180.0)
+        cuts = [0, *np.searchsorted(mono, edges, side="left").tolist(), len(alpha_u)]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            if b > a:
+                self._piece(alpha_u[a:b], horiz[a:b], keep[a:b], time_us[a:b], cover_from)
+
+    def _piece(self, alpha_u, horiz, keep, time_us, cover_from: float) -> None:
+        n = self.n
         self.latest_us = float(time_us[-1])
         u_all = np.floor(alpha_u / self.w).astype(np.int64)
-        # when the head entered each sector: an empty sector's time, whatever the chunking of the stream
-        enter = np.flatnonzero(np.concatenate([[True], u_all[1:] != u_all[:-1]]))
-        for uu, tt in zip(u_all[enter].tolist(), time_us[enter].tolist()):
-            self._entered.setdefault(uu, tt)
+        # open the sectors the head entered (first point of each), remembering when
+        first = np.flatnonzero(np.concatenate([[True], u_all[1:] != u_all[:-1]]))
+        uq = u_all[first]
+        if len(uq) > 1 and not bool(np.all(uq[1:] > uq[:-1])):  # interpolated azimuths stepped back
+            uq, first = np.unique(u_all, return_index=True)
+        sl = np.mod(uq, n)
+        fresh = self._open_u[sl] != uq
+        if self._done_u is not None:
+            fresh &= uq > self._done_u  # a late point of a finished sector opens nothing
+        fs = sl[fresh]
+        self._open_u[fs] = uq[fresh]
+        self._enter_t[fs] = time_us[first[fresh]]
+        self._min_h[fs] = np.inf
         if keep.any():
             u, h, t, a = u_all[keep], horiz[keep], time_us[keep], alpha_u[keep]
-            order = np.lexsort((h, u))  # by sector, nearest first
-            first = order[np.flatnonzero(np.concatenate([[True], u[order][1:] != u[order][:-1]]))]
-            for uu, hh, tt, aa in zip(u[first].tolist(), h[first].tolist(), t[first].tolist(), a[first].tolist()):
-                old = self._open.get(uu)
-                if old is None or hh < old[0]:
-                    self._open[uu] = (hh, tt, aa)
+            order = np.argsort(u, kind="stable")
+            u, h, t, a = u[order], h[order], t[order], a[order]
+            starts = np.flatnonzero(np.concatenate([[True], u[1:] != u[:-1]]))
+            gmin = np.minimum.reduceat(h, starts)
+            gid = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(u))))
+            pos = np.flatnonzero(h == gmin[gid])
+            pos = pos[np.concatenate([[True], gid[pos][1:] != gid[pos][:-1]])]  # the first nearest per sector
+            gs = np.mod(u[pos], n)
+            better = (self._open_u[gs] == u[pos]) & (h[pos] < self._min_h[gs])
+            bs, bp = gs[better], pos[better]
+            self._min_h[bs], self._min_t[bs], self._min_a[bs] = h[bp], t[bp], a[bp]
         u_done = int(math.floor(float(alpha_u.max()) / self.w)) - 1
         if self._done_u is None:
             self._done_u = int(u_all[0]) - 1  # the sector the stream starts in is partial
         if u_done <= self._done_u:
             return
-        lo = max(self._done_u + 1, u_done - self.n + 1)  # only the newest revolution matters
+        lo = max(self._done_u + 1, u_done - n + 1)  # only the newest revolution matters
         us = np.arange(lo, u_done + 1)
         covered = us * self.w >= cover_from - 1e-9
         self.skipped += int((~covered).sum())
         us = us[covered]
         if len(us):
-            vals = np.full(len(us), self.no_return_m)
-            stamps = np.full(len(us), self.latest_us)
-            alphas = (us + 0.5) * self.w
-            for i, uu in enumerate(us.tolist()):
-                hit = self._open.get(uu)
-                if hit is not None:
-                    vals[i], stamps[i], alphas[i] = hit
-                else:
-                    stamps[i] = self._entered.get(uu, self.latest_us)
-            slots = np.mod(us, self.n)
-            self.ranges[slots] = vals
-            self.stamp[slots] = stamps
-            self.point_angles[slots] = _ccw(alphas)
+            slots = np.mod(us, n)
+            held = self._open_u[slots] == us
+            hit = held & np.isfinite(self._min_h[slots])
+            self.ranges[slots] = np.where(hit, self._min_h[slots], self.no_return_m)
+            self.stamp[slots] = np.where(hit, self._min_t[slots], np.where(held, self._enter_t[slots],
+                                                                             self.latest_us))
+            self.point_angles[slots] = np.where(hit, _ccw(self._min_a[slots]), self.angles_deg[slots])
         self._done_u = u_done
-        for uu in [k for k in self._open if k <= u_done]:
-            del self._open[uu]
-        for uu in [k for k in self._entered if k <= u_done]:
-            del self._entered[uu]
+        done = (self._open_u != self._NONE) & (self._open_u <= u_done)
+        self._open_u[done] = self._NONE
 
     def scan(self) -> Scan:
         return Scan(self.angles_deg.copy(), self.ranges.copy(), self.point_angles.copy(), self.stamp.copy(), self.w,
