@@ -5,8 +5,10 @@ is emulated in ``--step-ms`` steps, each casting and encoding the packets due in
 that step (``LidarScanner.packets_between``), optionally sending them as UDP
 datagrams over loopback to a bound socket (``UdpLidarSender``), which this
 process drains.  The safe VM's side (``LidarPreprocessor.feed``: decode, height
-filter, binning into d) then runs over the same payloads in 100 ms batches, as
-its period would.
+filter, binning into d and the 1 deg sector scan) then runs over the same
+payloads in 100 ms batches, as its period would; again without the sector scan
+(the paper's d alone), and the zones' swept-path check (``SafetyZones.certify``
+with the scan, at 1 m/s and 0.5 rad/s) once per batch.
 
 Costs are CPU time of this process (``time.process_time``), so the figures
 count only the work and not the machine's other load; the fraction of a core is
@@ -36,6 +38,7 @@ CORRIDOR = "plants.rover.corridor:make_corridor"
 PREPROCESSOR = "safe_vm.rover.lidar:LidarPreprocessor"
 BINNING = "safe_vm.rover.lidar:LidarBinning"
 DRAIN = "safe_vm.rover.lidar:drain"
+ZONES = "safe_vm.rover.zones:SafetyZones"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -113,12 +116,28 @@ def run(argv: list[str]) -> int:
     n = len(payloads)
 
     # --- safe VM side: decode + filter + bin in 100 ms batches --------------------------------------------------
-    pre = load_entry_point(PREPROCESSOR)(load_entry_point(BINNING)(sensor_height_m=args.sensor_height))
+    binning = load_entry_point(BINNING)
     per_batch = int(round(0.1 * vlp16.PACKETS_PER_SECOND))
+    zones_cls = load_entry_point(ZONES)
+    d_only = load_entry_point(PREPROCESSOR)(binning(sensor_height_m=args.sensor_height, scan_sector_deg=0))
     c0 = time.process_time()
     for i in range(0, n, per_batch):
+        d_only.feed(payloads[i:i + per_batch])
+    d_only_cpu = time.process_time() - c0
+    pre = load_entry_point(PREPROCESSOR)(binning(sensor_height_m=args.sensor_height))
+    safe_cpu = path_cpu = 0.0
+    batches = path_checks = 0
+    for i in range(0, n, per_batch):
+        c0 = time.process_time()
         pre.feed(payloads[i:i + per_batch])
-    safe_cpu = time.process_time() - c0
+        c1 = time.process_time()
+        safe_cpu += c1 - c0
+        batches += 1
+        scan = pre.scan()
+        if scan is not None and scan.complete:
+            zones_cls().certify(pre.reading().d, (1.0, 0.5), 1.0, scan=scan, omega_measured=0.5)
+            path_cpu += time.process_time() - c1
+            path_checks += 1
     reading = pre.reading()
 
     stream_s = total_ns * 1e-9
@@ -141,6 +160,12 @@ def run(argv: list[str]) -> int:
         "safe_decode_bin_cpu_s": safe_cpu,
         "safe_core_fraction_at_754": safe_cpu / n * vlp16.PACKETS_PER_SECOND if n else None,
         "safe_packets_per_cpu_s": n / safe_cpu if safe_cpu > 0 else None,
+        "safe_d_only_cpu_s": d_only_cpu,
+        "safe_d_only_core_fraction_at_754": d_only_cpu / n * vlp16.PACKETS_PER_SECOND if n else None,
+        "sector_scan_cost_ratio": safe_cpu / d_only_cpu if d_only_cpu > 0 else None,
+        "safe_batch_ms": 1e3 * safe_cpu / batches if batches else None,
+        "path_checks": path_checks,
+        "path_check_ms": 1e3 * path_cpu / path_checks if path_checks else None,
         "safe_stats": pre.stats.as_dict(),
         "last_d_m": [round(float(x), 4) for x in reading.d],
         "wall_s": wall,
@@ -156,8 +181,14 @@ def run(argv: list[str]) -> int:
     if sender is not None:
         print(f"  UDP send      : {send_cpu:.3f} CPU s -> {100 * res['udp_core_fraction_at_754']:.1f} % of a core; "
               f"sent {sender.sent}, dropped {sender.dropped}, received {received}")
-    print(f"  safe VM decode + bin: {safe_cpu:.3f} CPU s -> {100 * res['safe_core_fraction_at_754']:.1f} % of a core "
-          f"({res['safe_packets_per_cpu_s']:.0f} packets per CPU-s); last d = {res['last_d_m']} m")
+    print(f"  safe VM decode + bin + sector scan: {safe_cpu:.3f} CPU s -> "
+          f"{100 * res['safe_core_fraction_at_754']:.1f} % of a core ({res['safe_packets_per_cpu_s']:.0f} packets per "
+          f"CPU-s, {res['safe_batch_ms']:.2f} ms per 100 ms batch); last d = {res['last_d_m']} m")
+    print(f"  ... d alone (no sector scan): {d_only_cpu:.3f} CPU s -> "
+          f"{100 * res['safe_d_only_core_fraction_at_754']:.1f} % of a core; with the scan "
+          f"{res['sector_scan_cost_ratio']:.2f}x that")
+    if path_checks:
+        print(f"  zones' swept-path check: {res['path_check_ms']:.2f} ms CPU per period ({path_checks} periods)")
     return 0
 
 

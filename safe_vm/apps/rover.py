@@ -304,6 +304,10 @@ class RoverSafe(Component):
         v_meas = self.driver.measured[0] if motion_fresh else math.inf
         w_meas = self.driver.measured[1] if motion_fresh else math.nan
         proposed = ans if fresh else (0.0, 0.0)
+        if all(math.isfinite(x) for x in proposed):
+            # what the base would execute (the driver's clamp): the zones judge and predict that command
+            proposed = (max(-self.p.max_linear_mps, min(self.p.max_linear_mps, proposed[0])),
+                        max(-self.p.max_angular_radps, min(self.p.max_angular_radps, proposed[1])))
         zone = None
         path, contact = "", math.nan
         if mode == "INIT":

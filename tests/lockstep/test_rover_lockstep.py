@@ -360,3 +360,33 @@ def test_lockstep_devices_of_the_rover_layout(tmp_path):
         assert any("frame ring" in n for n in devs.notes) and any("datagram link" in n for n in devs.notes)
     finally:
         devs.close()
+
+
+# seeds of `simplex-hil experiment rover-campaign` whose runs collided with the paper's three-ray zones alone:
+# 37 and 96 a thrown box the actor steered around and clipped, 47 the actor into a box by a wall, 10 a frozen
+# output (docs/figures/rover-campaign.csv, README)
+BLIND_SPOT_SEEDS = (10, 37, 47, 96)
+
+
+@pytest.fixture(scope="module")
+def blind_spot_campaign(tmp_path_factory):
+    from tools.exp_rover import run_campaign
+
+    out = tmp_path_factory.mktemp("campaign")
+    rows = {}
+    for label, zones in (("path", None), ("d_only", {"path_check": False})):
+        got, _table, _csv, _png = run_campaign(ROOT / "config/rover.yaml", BLIND_SPOT_SEEDS, 20.0, out / label,
+                                               jobs=2, echo=lambda *_: None, zones=zones)
+        rows[label] = {(r["seed"], r["zones"]): r for r in got}
+    return rows
+
+
+def test_swept_path_check_closes_the_blind_spots_of_the_three_rays(blind_spot_campaign):
+    path, d_only = blind_spot_campaign["path"], blind_spot_campaign["d_only"]
+    for seed in BLIND_SPOT_SEEDS:
+        assert path[(seed, "on")]["collisions"] == 0, (seed, path[(seed, "on")])
+        assert path[(seed, "on")]["min_clearance_m"] > 0.0
+    # the same runs with the paper's d alone: the blind spots are real (the check is what makes the difference)
+    assert sum(1 for s in BLIND_SPOT_SEEDS if d_only[(s, "on")]["collisions"] > 0) >= 3
+    # and the baseline without zones collides in most of them too
+    assert sum(1 for s in BLIND_SPOT_SEEDS if path[(s, "off")]["collisions"] > 0) >= 3

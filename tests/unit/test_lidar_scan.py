@@ -397,5 +397,8 @@ def test_bench_lidar_reports_figures_it_measured(capsys):
         res["cast_encode_cpu_s"] / res["packets"] * vlp16.PACKETS_PER_SECOND)
     assert res["safe_stats"]["malformed"] == 0 and res["safe_stats"]["lost"] == 0
     assert len(res["last_d_m"]) == 3 and all(0 < d < 100 for d in res["last_d_m"])
+    assert res["safe_d_only_cpu_s"] > 0 and res["sector_scan_cost_ratio"] == pytest.approx(
+        res["safe_decode_bin_cpu_s"] / res["safe_d_only_cpu_s"])
+    assert res["path_checks"] >= 1 and res["path_check_ms"] > 0  # the scan completes within the first revolution
     with pytest.raises(SystemExit):
         bench(["--seconds", "0"])
