@@ -36,7 +36,7 @@ from ..errors import SimplexError
 MOTION_COMMAND_ID = 0x111
 SYSTEM_STATE_ID = 0x211
 MOTION_STATE_ID = 0x221
-RC_STATE_ID = 0x241  # not encoded here; counts for protocol detection (section 1)
+RC_STATE_ID = 0x241  # RC state; counts for protocol detection (section 1; the Python SDK pyagxrobots needs it)
 ACTUATOR_HS_BASE_ID = 0x251  # 0x251..0x254: actuator 1..4 high-speed state
 ACTUATOR_LS_BASE_ID = 0x261  # 0x261..0x264: actuator 1..4 low-speed state
 ODOMETRY_ID = 0x311
@@ -400,11 +400,64 @@ class Odometry:
         return cls(left * ODOMETRY_SCALE, right * ODOMETRY_SCALE)
 
 
+class RcSwitch(IntEnum):
+    """A switch position in 0x241 byte 0 (section 3, "0x241 RC state"): two bits each."""
+
+    MIDDLE = 0b01  # SWB / SWC only
+    UP = 0b10
+    DOWN = 0b11
+
+
+_RC_SWITCHES = ("swa", "swb", "swc", "swd")
+_RC_TWO_WAY = ("swa", "swd")  # up / down only
+
+
+@dataclass(frozen=True)
+class RcState:
+    """0x241 (section 3, "0x241 RC state (SDK)"): the remote controller's switches and sticks.
+
+    Byte 0: SWA bits 0-1, SWB bits 2-3, SWC bits 4-5, SWD bits 6-7 (``RcSwitch``; SWA and SWD have no
+    middle); bytes 1-5: right stick H, right stick V, left stick V, left stick H, knob VAR_A (int8);
+    byte 6 reserved; byte 7 count.
+    """
+
+    swa: RcSwitch = RcSwitch.UP
+    swb: RcSwitch = RcSwitch.UP
+    swc: RcSwitch = RcSwitch.UP
+    swd: RcSwitch = RcSwitch.UP
+    right_h: int = 0
+    right_v: int = 0
+    left_v: int = 0
+    left_h: int = 0
+    var_a: int = 0
+    count: int = 0
+
+    can_id = RC_STATE_ID
+    STICKS = ("right_h", "right_v", "left_v", "left_h", "var_a")
+
+    def encode(self) -> bytes:
+        sw = 0
+        for i, name in enumerate(_RC_SWITCHES):
+            v = getattr(self, name)
+            if not isinstance(v, RcSwitch) or (name in _RC_TWO_WAY and v is RcSwitch.MIDDLE):
+                raise FrameError(f"frame 0x241: {name}={v!r} is not a position of that switch")
+            sw |= int(v) << (2 * i)
+        sticks = [_int(n, getattr(self, n), INT8) for n in self.STICKS]
+        return struct.pack(">B5bxB", sw, *sticks, _int("count", self.count, UINT8))
+
+    @classmethod
+    def decode(cls, data: bytes) -> "RcState":
+        _need(cls.can_id, data, 8)
+        sw, *rest = struct.unpack_from(">B5bxB", data)
+        pos = [_enum(RcSwitch, name, (sw >> (2 * i)) & 0b11, cls.can_id) for i, name in enumerate(_RC_SWITCHES)]
+        return cls(*pos, *rest)
+
+
 AgilexFrame = Union[MotionCommand, ControlModeConfig, ErrorClear, SystemState, MotionState,
-                    ActuatorHighSpeed, ActuatorLowSpeed, Odometry]
+                    ActuatorHighSpeed, ActuatorLowSpeed, Odometry, RcState]
 
 HOST_TO_BASE_IDS = frozenset({MOTION_COMMAND_ID, CONTROL_MODE_ID, ERROR_CLEAR_ID})
-BASE_TO_HOST_IDS = frozenset({SYSTEM_STATE_ID, MOTION_STATE_ID, ODOMETRY_ID}
+BASE_TO_HOST_IDS = frozenset({SYSTEM_STATE_ID, MOTION_STATE_ID, ODOMETRY_ID, RC_STATE_ID}
                              | {ACTUATOR_HS_BASE_ID + i for i in range(ACTUATOR_COUNT)}
                              | {ACTUATOR_LS_BASE_ID + i for i in range(ACTUATOR_COUNT)})
 KNOWN_IDS = HOST_TO_BASE_IDS | BASE_TO_HOST_IDS
@@ -413,7 +466,7 @@ KNOWN_IDS = HOST_TO_BASE_IDS | BASE_TO_HOST_IDS
 def _decoder(can_id: int) -> Callable[[bytes], AgilexFrame] | None:
     fixed = {MOTION_COMMAND_ID: MotionCommand.decode, CONTROL_MODE_ID: ControlModeConfig.decode,
              ERROR_CLEAR_ID: ErrorClear.decode, SYSTEM_STATE_ID: SystemState.decode,
-             MOTION_STATE_ID: MotionState.decode, ODOMETRY_ID: Odometry.decode}
+             MOTION_STATE_ID: MotionState.decode, ODOMETRY_ID: Odometry.decode, RC_STATE_ID: RcState.decode}
     if can_id in fixed:
         return fixed[can_id]
     if ACTUATOR_HS_BASE_ID <= can_id < ACTUATOR_HS_BASE_ID + ACTUATOR_COUNT:
@@ -426,7 +479,7 @@ def _decoder(can_id: int) -> Callable[[bytes], AgilexFrame] | None:
 def encode(frame: AgilexFrame) -> tuple[int, bytes]:
     """(standard CAN id, 8 data bytes) of a frame; FrameError if a field is out of range."""
     if not isinstance(frame, (MotionCommand, ControlModeConfig, ErrorClear, SystemState, MotionState,
-                              ActuatorHighSpeed, ActuatorLowSpeed, Odometry)):
+                              ActuatorHighSpeed, ActuatorLowSpeed, Odometry, RcState)):
         raise FrameError(f"cannot encode {type(frame).__name__}: not an AgileX V2 frame of this codec")
     return frame.can_id, frame.encode()
 

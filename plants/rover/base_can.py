@@ -4,13 +4,23 @@ Facts from reference/agilex_scout_can.md (sections cited as "section N"):
 
 * Power-on in standby; in standby the base answers only 0x421 (section 3, "0x421";
   section 4 "mode precondition").  0x421 byte 0 = 0x01 selects CAN command mode;
-  then 0x111 motion commands drive it and 0x441 clears errors.  There is no RC
-  transmitter in the emulation, so nothing overrides CAN command mode.
+  then 0x111 motion commands drive it and 0x441 clears errors.  The RC state
+  (0x241, below) reports a transmitter with its sticks centred that never drives the
+  base, so nothing overrides CAN command mode.
 * Published whatever the mode (the SDK detects protocol V2 passively on the first
   0x221 or 0x241 within 5 s, appendix and section 6 "emulator start-up contract"),
   at the Scout 2.0 manual v1.3.0 periods (section 2): 0x211 system state 100 ms,
   0x221 motion state 20 ms, 0x251-0x254 and 0x261-0x264 actuator states 20 ms,
   0x311 odometry 20 ms.  Every frame DLC 8 with all bytes defined (appendix).
+* 0x241 RC state every ``rc_state_period_ms`` (20 ms; the reference gives no period):
+  the Scout Mini's RC receiver with the transmitter on, every switch up (SWB up is the
+  manual's precondition for CAN command mode, section 4) and the sticks centred.  The
+  vendor's Python SDK (pyagxrobots) detects protocol V2 only from 0x241, so without it
+  that SDK never leaves its detection loop.  The sticks never drive the base.
+* The groups are staggered by ``stagger_ms`` (0x221 at power-on, then 0x241, 0x251-0x254,
+  0x261-0x264, 0x311 and 0x211 4, 8 ... 20 ms later) rather than sent in one burst: a controller spreads its transmissions, and the Python SDK's
+  detection loop reads with a 10 ms timeout and crashes on the first gap longer than
+  that (it dereferences the None of a timed-out ``recv``).
 * Communication protection (section 4): after a 0x111 has been received, if no next
   one arrives within 500 ms the base sets its speed to 0.  It reports this in 0x211 as
   error code 0x0200 "high-level (host) communication" (SDK masks, section 3) and, our
@@ -51,6 +61,8 @@ class BaseCanParams:
     actuator_hs_period_ms: float = 20.0  # 0x251-0x254
     actuator_ls_period_ms: float = 20.0  # 0x261-0x264 (Scout 2.0; Tracer 100 ms)
     odometry_period_ms: float = 20.0  # 0x311
+    rc_state_period_ms: float = 20.0  # 0x241 (0: not sent; no period in the reference)
+    stagger_ms: float = 4.0  # group k first sent k * stagger_ms after power-on
     command_timeout_ms: float = 500.0  # 0x111 receive timeout (section 4)
     poll_ms: float = 1.0  # how often the node looks at its receive queue (emulation granularity)
     max_linear_mps: float = 3.0  # section 5, ScoutMiniLimits
@@ -70,6 +82,10 @@ class BaseCanParams:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 problems.append(f"{name}={v!r}: must be a finite number > 0")
+        for name in ("rc_state_period_ms", "stagger_ms"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                problems.append(f"{name}={v!r}: must be a finite number >= 0")
         for name in ("driver_temperature_c", "motor_temperature_c"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or not -128 <= v <= 127:
@@ -238,7 +254,9 @@ class ScoutBaseCanNode:
     frames that are due.  It does not own the bus (the world's device); it never closes it.
     """
 
-    GROUPS = ("system", "motion", "actuator_hs", "actuator_ls", "odometry")
+    # in the order of their first transmission (``stagger_ms`` apart): 0x221 first, at power-on, for the C++
+    # SDK's detector, then 0x241 for the Python SDK's
+    GROUPS = ("motion", "rc", "actuator_hs", "actuator_ls", "odometry", "system")
 
     def __init__(self, bus: can.BusABC, params: BaseCanParams = BaseCanParams(), *, start_ns: int = 0,
                  events: Any = None) -> None:
@@ -262,10 +280,14 @@ class ScoutBaseCanNode:
             "actuator_hs": int(round(params.actuator_hs_period_ms * NS_PER_MS)),
             "actuator_ls": int(round(params.actuator_ls_period_ms * NS_PER_MS)),
             "odometry": int(round(params.odometry_period_ms * NS_PER_MS)),
+            "rc": int(round(params.rc_state_period_ms * NS_PER_MS)),
         }
+        self._rc_count = 0
         self._timeout_ns = int(round(params.command_timeout_ms * NS_PER_MS))
         self._poll_ns = max(1, int(round(params.poll_ms * NS_PER_MS)))
-        self._due = {g: int(start_ns) for g in self.GROUPS}
+        stagger = int(round(params.stagger_ms * NS_PER_MS))
+        self._groups = tuple(g for g in self.GROUPS if self._period_ns[g] > 0)
+        self._due = {g: int(start_ns) + k * stagger for k, g in enumerate(self._groups)}
         self._last_step_ns: Optional[int] = None
         self._start_ns = int(start_ns)
 
@@ -323,7 +345,7 @@ class ScoutBaseCanNode:
             self._handle(msg, now_ns)
         if self._last_cmd_ns is not None and now_ns - self._last_cmd_ns >= self._timeout_ns:
             self._protection_stop(now_ns)
-        for group in self.GROUPS:
+        for group in self._groups:
             due = self._due[group]
             if due <= now_ns:
                 self._publish(group, now_ns)
@@ -424,6 +446,10 @@ class ScoutBaseCanNode:
             mm = 1.0 / ax.ODOMETRY_SCALE
             return [ax.Odometry(_wrap32(round(fb.odometry_left_m * mm)) * ax.ODOMETRY_SCALE,
                                 _wrap32(round(fb.odometry_right_m * mm)) * ax.ODOMETRY_SCALE)]
+        if group == "rc":
+            frame = ax.RcState(count=self._rc_count)
+            self._rc_count = (self._rc_count + 1) & 0xFF
+            return [frame]
         raise KeyError(group)
 
     def _publish(self, group: str, now_ns: int) -> None:

@@ -111,6 +111,10 @@ def _random_payload(rng: random.Random, cid: int) -> bytes:
         b = bytearray([rng.choice([0, 1, 2])]) + bytearray(7)
     elif cid == 0x441:
         b = bytearray([rng.randrange(5)]) + bytearray(7)
+    elif cid == 0x241:  # SWA, SWD up/down; SWB, SWC also middle; byte 6 reserved
+        b[0] = (rng.choice([2, 3]) | rng.choice([1, 2, 3]) << 2 | rng.choice([1, 2, 3]) << 4
+                | rng.choice([2, 3]) << 6)
+        b[6] = 0
     return bytes(b)
 
 
@@ -223,6 +227,18 @@ def test_python_can_message_helpers():
 
 def test_id_sets_and_helpers():
     assert ax.HOST_TO_BASE_IDS == {0x111, 0x421, 0x441}
-    assert ax.BASE_TO_HOST_IDS == {0x211, 0x221, 0x251, 0x252, 0x253, 0x254, 0x261, 0x262, 0x263, 0x264, 0x311}
+    assert ax.BASE_TO_HOST_IDS == {0x211, 0x221, 0x241, 0x251, 0x252, 0x253, 0x254, 0x261, 0x262, 0x263, 0x264,
+                                   0x311}
     assert [int(ax.motor_comm_error(i)) for i in (1, 2, 3, 4)] == [0x08, 0x10, 0x20, 0x40]
     assert math.isclose(ax.decode(0x211, ax.SystemState(battery_voltage_v=25.3).encode()).battery_voltage_v, 25.3)
+
+
+def test_rc_state_layout_and_undefined_switch_positions():
+    f = ax.RcState(ax.RcSwitch.UP, ax.RcSwitch.MIDDLE, ax.RcSwitch.DOWN, ax.RcSwitch.DOWN, -5, 7, 127, -128, 3, 42)
+    # byte 0: SWD 11, SWC 11, SWB 01, SWA 10 (section 3, "0x241 RC state"); sticks int8; byte 6 reserved
+    assert ax.encode(f) == (0x241, bytes.fromhex("f6fb077f8003002a"))
+    assert ax.decode(0x241, bytes.fromhex("f6fb077f8003002a")) == f
+    with pytest.raises(ax.FrameError, match="swa"):
+        ax.decode(0x241, bytes(8))  # 0b00 is no position
+    with pytest.raises(ax.FrameError, match="swa"):
+        ax.RcState(swa=ax.RcSwitch.MIDDLE).encode()  # SWA has no middle

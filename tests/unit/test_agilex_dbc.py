@@ -57,6 +57,10 @@ def codec_signals(frame: ax.AgilexFrame) -> dict[str, float]:
                 **{name: int(bool(st & bit)) for name, bit in DRIVER_SIGNALS.items()}}
     if isinstance(frame, ax.Odometry):
         return {"LeftWheelOdometry": frame.left_m, "RightWheelOdometry": frame.right_m}
+    if isinstance(frame, ax.RcState):
+        return {"SWA": int(frame.swa), "SWB": int(frame.swb), "SWC": int(frame.swc), "SWD": int(frame.swd),
+                "RightStickH": frame.right_h, "RightStickV": frame.right_v, "LeftStickV": frame.left_v,
+                "LeftStickH": frame.left_h, "VarA": frame.var_a, "Count": frame.count}
     raise AssertionError(f"no DBC mapping for {frame!r}")
 
 
@@ -102,7 +106,8 @@ def test_dbc_covers_exactly_the_codec_frames(db):
         assert m.senders == (["Host"] if m.frame_id in ax.HOST_TO_BASE_IDS else ["ScoutBase"])
     p = BaseCanParams()
     cycle = {0x111: 20, 0x211: p.system_state_period_ms, 0x221: p.motion_state_period_ms,
-             0x311: p.odometry_period_ms, **{0x251 + i: p.actuator_hs_period_ms for i in range(4)},
+             0x311: p.odometry_period_ms, 0x241: p.rc_state_period_ms,
+             **{0x251 + i: p.actuator_hs_period_ms for i in range(4)},
              **{0x261 + i: p.actuator_ls_period_ms for i in range(4)}}
     assert {m.frame_id: m.cycle_time for m in db.messages if m.cycle_time} == cycle
     assert db.dbc.attributes["Baudrate"].value == 500000
@@ -133,6 +138,9 @@ def test_random_payloads_decode_alike_and_re_encode_to_the_same_bytes(db):
                 b[6] = b[7] = 0
             elif cid in (0x421, 0x441):
                 b = bytearray([rng.randrange(3 if cid == 0x421 else 5)]) + bytearray(7)
+            elif cid == 0x241:
+                b[0] = rng.choice([2, 3]) | rng.choice([1, 2, 3]) << 2 | rng.choice([1, 2, 3]) << 4 | rng.choice([2, 3]) << 6
+                b[6] = 0
             data = bytes(b)
             frame = ax.decode(cid, data)
             signals = db.decode_message(cid, data, decode_choices=False)

@@ -76,16 +76,21 @@ def test_every_feedback_frame_at_its_reference_period_from_power_on(closing):
     closing.append(s)
     s.run_until(10 * S - 1)
     counts = Counter(m.arbitration_id for m in s.log.received())
-    expect = {0x211: 100, 0x221: 500, 0x311: 500, **{i: 500 for i in range(0x251, 0x255)},
+    expect = {0x211: 100, 0x221: 500, 0x241: 500, 0x311: 500, **{i: 500 for i in range(0x251, 0x255)},
               **{i: 500 for i in range(0x261, 0x265)}}
     assert dict(counts) == expect  # 10 s of virtual time: 100 ms and 20 ms periods, nothing else
+    # staggered 4 ms apart from power-on, 0x221 first: never a gap over 4 ms (the Python SDK's 10 ms recv)
+    offset_ms = {0x221: 0, 0x241: 4, **{i: 8 for i in range(0x251, 0x255)}, **{i: 12 for i in range(0x261, 0x265)},
+                 0x311: 16, 0x211: 20}
     times = defaultdict(list)
     for m in s.log.received():
         times[m.arbitration_id].append(round(m.timestamp * 1e9))
         assert m.dlc == 8 and not m.is_extended_id  # DLC 8, all bytes defined (appendix)
     for cid, ts in times.items():
         period = 100 * MS if cid == 0x211 else 20 * MS
-        assert ts[0] == 0 and {b - a for a, b in zip(ts, ts[1:])} == {period}, hex(cid)
+        assert ts[0] == offset_ms[cid] * MS and {b - a for a, b in zip(ts, ts[1:])} == {period}, hex(cid)
+    stamps = sorted({round(m.timestamp * 1e9) for m in s.log.received()})
+    assert max(b - a for a, b in zip(stamps, stamps[1:])) == 4 * MS
     first = ax.decode(0x211, received(s, 0x211)[0].data)
     assert first.control_mode is ax.ControlMode.STANDBY and first.vehicle_state is ax.VehicleState.NORMAL
     assert s.log.received()[0].timestamp == 0.0  # something the SDK's detector counts goes out at power-on
@@ -94,11 +99,12 @@ def test_every_feedback_frame_at_its_reference_period_from_power_on(closing):
 
 def test_periods_are_configurable_and_counted_in_virtual_time(closing):
     s, _ = session(params=BaseCanParams(system_state_period_ms=20.0, actuator_ls_period_ms=100.0,
-                                        odometry_period_ms=50.0))
+                                        odometry_period_ms=50.0, stagger_ms=0.0, rc_state_period_ms=0.0))
     closing.append(s)
     s.run_until(3 * S - 1)
     counts = Counter(m.arbitration_id for m in s.log.received())
     assert counts[0x211] == 150 and counts[0x261] == 30 and counts[0x311] == 60 and counts[0x221] == 150
+    assert 0x241 not in counts  # rc_state_period_ms 0: not sent
 
 
 def test_system_state_count_rolls_over_at_256(closing):
@@ -114,7 +120,7 @@ def test_feedback_from_the_vehicle_model_is_published(closing):
     closing.append(s)
     s.node.set_feedback(BaseFeedback(1.25, -0.4, (100.0, -200.4, 300.6, 32767.9), (1.04, -2.0, 0.0, 5000.0),
                                      (1, -2, 2 ** 31, -(2 ** 31) - 1), 12.3456, -0.0004))
-    s.run_until(0)
+    s.run_until(20 * MS)
     ms = ax.decode(0x221, received(s, 0x221)[-1].data)
     assert (ms.linear_mps, ms.angular_radps, ms.lateral_mps, ms.steering_rad) == (1250 * 0.001, -400 * 0.001, 0, 0)
     hs = [ax.decode(0x251 + i, received(s, 0x251 + i)[-1].data) for i in range(4)]
@@ -144,7 +150,7 @@ def test_motion_commands_are_ignored_until_0x421_selects_can_mode(closing):
     assert s.node.command.as_tuple() == pytest.approx((0.5, 0.2), abs=1e-12)
     s.run_until(250 * MS)
     modes = [(t, st.control_mode) for t, st in system_states(s)]
-    assert modes[0] == (0, ax.ControlMode.STANDBY) and modes[-1] == (200 * MS, ax.ControlMode.CAN_COMMAND)
+    assert modes[0] == (20 * MS, ax.ControlMode.STANDBY) and modes[-1] == (220 * MS, ax.ControlMode.CAN_COMMAND)
     ls = ax.decode(0x262, received(s, 0x262)[-1].data)
     assert ls.state & ax.DriverState.DRIVER_ENABLED
     assert [e["mode"] for e in s.events.records if e["kind"] == "base_mode"] == ["can_command"]
@@ -295,7 +301,10 @@ def test_0x441_is_ignored_in_standby_and_clears_one_motor_or_all(closing):
 def test_next_wakeup_covers_publications_polling_and_the_deadline(closing):
     bus, other = virtual_pair()
     try:
-        node = ScoutBaseCanNode(bus, BaseCanParams(poll_ms=50.0), start_ns=7)
+        staggered = ScoutBaseCanNode(bus, BaseCanParams(poll_ms=50.0), start_ns=7)
+        staggered.step(7)
+        assert staggered.next_wakeup_ns() == 7 + 4 * MS  # 0x241, staggered after 0x221
+        node = ScoutBaseCanNode(bus, BaseCanParams(poll_ms=50.0, stagger_ms=0.0), start_ns=7)
         assert node.next_wakeup_ns() == 7
         node.step(7)
         assert node.next_wakeup_ns() == 7 + 20 * MS

@@ -29,6 +29,7 @@ import time
 import pytest
 
 import _rover_case as rc
+from _candump import CandumpToFile
 
 pytestmark = [pytest.mark.vcan, pytest.mark.timeout(600)]
 
@@ -39,40 +40,6 @@ V_CMD = 0.6
 HEARTBEAT_TIMEOUT_MS = 10_000.0  # every process's, VMs (config) and world (the manager's WORLD_SUPERVISION)
 WAIT_S = 60.0
 HERE = os.path.dirname(os.path.abspath(__file__))
-
-
-class CandumpToFile:
-    """``candump -L vcan0`` writing to a file: a pipe nobody reads during the run would fill and stall it."""
-
-    def __init__(self, path, iface: str = "vcan0") -> None:
-        self.path = path
-        self._out = open(path, "wb")
-        self.proc = subprocess.Popen(["candump", "-L", iface], stdout=self._out, stderr=subprocess.PIPE,
-                                     stdin=subprocess.DEVNULL)
-
-    def lines(self) -> list[str]:
-        return self.path.read_text().splitlines()
-
-    def sync(self, iface: str = "vcan0") -> None:
-        """Send a marker frame until candump has shown it: it has no ready signal of its own."""
-        deadline = time.monotonic() + WAIT_S
-        while not any(f"{iface} 7E0#5A" in ln for ln in self.lines()):
-            assert self.proc.poll() is None, f"candump exited {self.proc.returncode}: {self.proc.stderr.read()!r}"
-            assert time.monotonic() < deadline, f"candump {iface} never showed the marker frame 7E0#5A"
-            subprocess.run(["cansend", iface, "7E0#5A"], check=True, timeout=WAIT_S)
-            time.sleep(0.5)
-
-    def stop(self) -> list[str]:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=WAIT_S)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self.proc.stderr.close()
-        self._out.close()
-        return self.lines()
 
 
 def test_rover_hil_on_vcan0_candump_sees_both_ends_and_the_rover_drives(tmp_path, monkeypatch):
