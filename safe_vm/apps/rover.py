@@ -310,7 +310,9 @@ class RoverSafe(Component):
                         max(-self.p.max_angular_radps, min(self.p.max_angular_radps, proposed[1])))
         zone = None
         path, contact = "", math.nan
-        if mode == "INIT":
+        if mode == "INIT" or not self.driver.ready:
+            # no d yet, or the base not detected / not in CAN command mode: nothing to certify (a prediction
+            # from an unknown speed would latch a stop before the rover ever moved)
             cmd = (0.0, 0.0)
         elif self.p.zones_enabled:
             was_latched = self.zones.latched

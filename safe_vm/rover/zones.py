@@ -81,7 +81,11 @@ Three refinements the paper leaves open:
   closer to what d sees.  A pure rotation at standstill (the paper's "stops and
   starts rotating on itself" at the QR code, near the end wall) is allowed with
   v = 0 while every distance stays above ``rotation_clearance_m`` (the
-  footprint's circumradius, 0.43 m, plus margin); otherwise it stops too.
+  footprint's circumradius, 0.43 m, plus margin); otherwise it stops too.  An
+  unknown speed (no fresh 0x221) counts as moving, except for a full stop request
+  (0, 0), which is applied without latching ("hold"): nothing safer exists, and the
+  next period with the base's feedback decides (a 120 ms stall of the safe VM on a
+  loaded host otherwise latched a stop while the rover was spinning at the QR code).
 
 The stop is latched: until ``acknowledge`` every command is (0, 0).  An
 acknowledgement while still in Z3 with a forward request latches again at once.
@@ -408,7 +412,7 @@ class ZoneVerdict:
     zone: Zone
     front: Zone
     lateral: Zone
-    action: str  # "pass" | "capped" | "slowed" | "rotate_only" | "stop" (latched now) | "stopped" | "invalid"
+    action: str  # "pass" | "capped" | "slowed" | "rotate_only" | "hold" | "stop" (latched now) | "stopped" | "invalid"
     cap_mps: float | None = None
     latched: bool = False
     path: str = "off"  # the swept-path check: "off" (no scan / disabled / not run), "clear", "slowed", "blocked"
@@ -483,7 +487,12 @@ class SafetyZones:
         if v < 0.0 and not cfg.allow_reverse:
             v, reversed_cut = 0.0, True
         if zone is Zone.Z3:
-            vm = float(v_measured) if math.isfinite(float(v_measured)) else math.inf
+            known = math.isfinite(float(v_measured))
+            if not known and v == 0.0 and w == 0.0:
+                # a full stop with the motion unknown (no fresh 0x221): it cannot be made safer, and latching
+                # would turn a feedback dropout into an operator call; the next period with feedback decides
+                return (0.0, 0.0), ZoneVerdict(zone, zf, zl, "hold", 0.0, False)
+            vm = float(v_measured) if known else math.inf
             moving = v > 0.0 or vm > cfg.moving_mps
             clear = min(_clean_d(d)) >= cfg.rotation_clearance_m
             if moving or not cfg.rotate_in_place or not clear:

@@ -415,3 +415,16 @@ def test_side_swipe_of_a_box_beside_the_body_is_prevented():
     touched, zones, _ = drive_with_scan(box, (0.0, 0.0, 0.0), (0.5, 1.0))
     assert not touched
     assert drive_with_scan(box, (0.0, 0.0, 0.0), (0.5, 1.0), ZoneConfig(path_check=False))[0]
+
+
+def test_unknown_speed_in_z3_latches_unless_the_request_is_a_full_stop():
+    z = SafetyZones()
+    (v, w), ver = z.certify(d(front=0.9), (0.0, 0.0), v_measured=math.inf)
+    assert (v, w, ver.action, z.latched) == (0.0, 0.0, "hold", False)  # nothing safer: no operator call
+    assert z.certify(d(front=0.9), (0.0, 1.0), v_measured=math.inf)[1].action == "stop"  # rotating blind
+    z.acknowledge()
+    assert z.certify(d(front=0.9), (0.2, 0.0), v_measured=math.inf)[1].action == "stop"
+    z.acknowledge()
+    # with feedback again: a standing rover rotates, a rolling one is stopped
+    assert z.certify(d(front=0.9), (0.0, 1.0), v_measured=0.0)[1].action == "rotate_only"
+    assert z.certify(d(front=0.9), (0.0, 0.0), v_measured=0.4)[1].action == "stop"
