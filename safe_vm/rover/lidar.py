@@ -197,7 +197,9 @@ class Scan:
     ``angles_deg`` sector centres counter-clockwise from x (the decoder's frame, like d's bins);
     ``ranges_m`` the minimum horizontal range of the kept points of that sector's last complete pass
     (``no_return_m`` when it held none) and ``point_angles_deg`` that nearest point's own angle (the centre
-    for an empty sector); ``stamp_us`` the device time (us since the top of the hour) of the
+    for an empty sector), ``point_heights_m`` its height above the floor and ``blind_m`` the horizontal range
+    inside which the lowest laser passes over that height (a point that close is no longer seen: the sensor
+    cannot tell it is still there from the scan alone); ``stamp_us`` the device time (us since the top of the hour) of the
     pass (of its nearest point; of the sweep for an empty sector), -1 before the first; ``sector_deg`` the
     width; ``latest_us`` the device time of the newest packet fed.
     """
@@ -205,6 +207,8 @@ class Scan:
     angles_deg: np.ndarray
     ranges_m: np.ndarray
     point_angles_deg: np.ndarray
+    point_heights_m: np.ndarray
+    blind_m: np.ndarray
     stamp_us: np.ndarray
     sector_deg: float
     no_return_m: float
@@ -220,7 +224,10 @@ class Scan:
         return np.where(self.stamp_us >= 0, age, np.inf) + lag_s
 
     def points(self, max_range_m: float = math.inf) -> tuple[np.ndarray, np.ndarray]:
-        """(mask, xy) of the sectors with a return nearer than ``max_range_m``: xy (n, 2) of each one's nearest point."""
+        """(mask, xy) of the sectors with a return nearer than ``max_range_m``: xy (n, 2) of each one's nearest point.
+
+        The mask also selects the same points' ``blind_m`` and ``point_heights_m``.
+        """
         m = (self.ranges_m < self.no_return_m) & (self.ranges_m <= max_range_m) & (self.stamp_us >= 0)
         a = np.deg2rad(self.point_angles_deg[m])
         r = self.ranges_m[m]
@@ -239,8 +246,13 @@ class SectorScan:
 
     _NONE = np.iinfo(np.int64).min
 
-    def __init__(self, sector_deg: float, no_return_m: float) -> None:
+    def __init__(self, sector_deg: float, no_return_m: float, sensor_height_m: float = 0.35) -> None:
         self.n = int(round(360.0 / sector_deg))
+        self.sensor_height_m = float(sensor_height_m)
+        # the lowest laser's elevation and its origin's offset (vlp16.py: -15 deg, +11.2 mm)
+        low = int(np.argmin(vlp16.ELEVATION_DEG))
+        self._low_tan = math.tan(math.radians(-float(vlp16.ELEVATION_DEG[low])))
+        self._low_origin_m = self.sensor_height_m + float(vlp16.VERTICAL_CORRECTION_M[low])
         self.w = 360.0 / self.n
         self.no_return_m = float(no_return_m)
         self.ranges = np.full(self.n, self.no_return_m)
@@ -254,6 +266,8 @@ class SectorScan:
         self._min_h = np.full(self.n, np.inf)
         self._min_t = np.zeros(self.n)
         self._min_a = np.zeros(self.n)
+        self._min_z = np.zeros(self.n)
+        self.heights = np.zeros(self.n)
         # centres: alpha (clockwise) (j + 0.5) w -> counter-clockwise angle, folded into (-180, 180]
         alpha_c = (np.arange(self.n) + 0.5) * self.w
         self.angles_deg = _ccw(alpha_c)
@@ -263,7 +277,9 @@ class SectorScan:
         self._open_u[:] = self._NONE
 
     def consume(self, alpha_u: np.ndarray, horiz: np.ndarray, keep: np.ndarray, time_us: np.ndarray,
-                cover_from: float) -> None:
+                cover_from: float, z_floor: np.ndarray | None = None) -> None:
+        if z_floor is None:
+            z_floor = np.zeros_like(horiz)
         if len(alpha_u) == 0:
             return
         # cut into pieces of at most half a revolution (azimuth is non-decreasing up to the interpolation)
@@ -272,9 +288,9 @@ class SectorScan:
         cuts = [0, *np.searchsorted(mono, edges, side="left").tolist(), len(alpha_u)]
         for a, b in zip(cuts[:-1], cuts[1:]):
             if b > a:
-                self._piece(alpha_u[a:b], horiz[a:b], keep[a:b], time_us[a:b], cover_from)
+                self._piece(alpha_u[a:b], horiz[a:b], keep[a:b], time_us[a:b], cover_from, z_floor[a:b])
 
-    def _piece(self, alpha_u, horiz, keep, time_us, cover_from: float) -> None:
+    def _piece(self, alpha_u, horiz, keep, time_us, cover_from: float, z_floor) -> None:
         n = self.n
         self.latest_us = float(time_us[-1])
         u_all = np.floor(alpha_u / self.w).astype(np.int64)
@@ -292,9 +308,9 @@ class SectorScan:
         self._enter_t[fs] = time_us[first[fresh]]
         self._min_h[fs] = np.inf
         if keep.any():
-            u, h, t, a = u_all[keep], horiz[keep], time_us[keep], alpha_u[keep]
+            u, h, t, a, z = u_all[keep], horiz[keep], time_us[keep], alpha_u[keep], z_floor[keep]
             order = np.argsort(u, kind="stable")
-            u, h, t, a = u[order], h[order], t[order], a[order]
+            u, h, t, a, z = u[order], h[order], t[order], a[order], z[order]
             starts = np.flatnonzero(np.concatenate([[True], u[1:] != u[:-1]]))
             gmin = np.minimum.reduceat(h, starts)
             gid = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(u))))
@@ -303,7 +319,7 @@ class SectorScan:
             gs = np.mod(u[pos], n)
             better = (self._open_u[gs] == u[pos]) & (h[pos] < self._min_h[gs])
             bs, bp = gs[better], pos[better]
-            self._min_h[bs], self._min_t[bs], self._min_a[bs] = h[bp], t[bp], a[bp]
+            self._min_h[bs], self._min_t[bs], self._min_a[bs], self._min_z[bs] = h[bp], t[bp], a[bp], z[bp]
         u_done = int(math.floor(float(alpha_u.max()) / self.w)) - 1
         if self._done_u is None:
             self._done_u = int(u_all[0]) - 1  # the sector the stream starts in is partial
@@ -322,13 +338,15 @@ class SectorScan:
             self.stamp[slots] = np.where(hit, self._min_t[slots], np.where(held, self._enter_t[slots],
                                                                              self.latest_us))
             self.point_angles[slots] = np.where(hit, _ccw(self._min_a[slots]), self.angles_deg[slots])
+            self.heights[slots] = np.where(hit, self._min_z[slots], 0.0)
         self._done_u = u_done
         done = (self._open_u != self._NONE) & (self._open_u <= u_done)
         self._open_u[done] = self._NONE
 
     def scan(self) -> Scan:
-        return Scan(self.angles_deg.copy(), self.ranges.copy(), self.point_angles.copy(), self.stamp.copy(), self.w,
-                    self.no_return_m, self.latest_us)
+        blind = np.maximum(self._low_origin_m - self.heights, 0.0) / self._low_tan
+        return Scan(self.angles_deg.copy(), self.ranges.copy(), self.point_angles.copy(), self.heights.copy(), blind,
+                    self.stamp.copy(), self.w, self.no_return_m, self.latest_us)
 
 
 class LidarPreprocessor:
@@ -351,8 +369,8 @@ class LidarPreprocessor:
         self._last_ts: int | None = None
         self._cover_from = math.inf  # unwrapped azimuth (deg) since which the stream has no gap
         self.stats = LidarStats()
-        self.sectors = (SectorScan(binning.scan_sector_deg, binning.no_return_m) if binning.scan_sector_deg > 0
-                        else None)
+        self.sectors = (SectorScan(binning.scan_sector_deg, binning.no_return_m, binning.sensor_height_m)
+                        if binning.scan_sector_deg > 0 else None)
 
     # --- input ----------------------------------------------------------------------------------------------
     def feed(self, payloads: Iterable[bytes]) -> int:
@@ -401,15 +419,16 @@ class LidarPreprocessor:
         alpha_u = np.repeat(block_u, vlp16.CHANNELS_PER_BLOCK) + np.mod(pts.azimuth_deg - block_deg, 360.0)
         horiz = np.hypot(pts.x, pts.y)
         keep = keep_mask(pts.valid, pts.range_m, horiz, pts.z, self.binning)
+        z_floor = pts.z + self.binning.sensor_height_m
 
         # the stretches between gaps, in order; a gap (or the first packet ever) restarts coverage
         start = 0
         for bi in (int(x) for x in breaks):
             if bi > start:
-                self._consume(alpha_u, horiz, keep, start, bi, int(ts[bi - 1]), pts.time_us)
+                self._consume(alpha_u, horiz, keep, start, bi, int(ts[bi - 1]), pts.time_us, z_floor)
             self._restart(float(alpha_u[bi * vlp16.POINTS_PER_PACKET]))
             start = bi
-        self._consume(alpha_u, horiz, keep, start, n, int(ts[n - 1]), pts.time_us)
+        self._consume(alpha_u, horiz, keep, start, n, int(ts[n - 1]), pts.time_us, z_floor)
         return n
 
     def _restart(self, alpha_u: float) -> None:
@@ -419,11 +438,11 @@ class LidarPreprocessor:
             self.sectors.restart()
         self._cover_from = alpha_u
 
-    def _consume(self, alpha_u, horiz, keep, p0: int, p1: int, stamp: int, time_us) -> None:
+    def _consume(self, alpha_u, horiz, keep, p0: int, p1: int, stamp: int, time_us, z_floor) -> None:
         sl = slice(p0 * vlp16.POINTS_PER_PACKET, p1 * vlp16.POINTS_PER_PACKET)
         a, h, kp = alpha_u[sl], horiz[sl], keep[sl]
         if self.sectors is not None:
-            self.sectors.consume(a, h, kp, time_us[sl], self._cover_from)
+            self.sectors.consume(a, h, kp, time_us[sl], self._cover_from, z_floor[sl])
         a_max = float(a.max())
         for i, s in enumerate(self._start):
             rel = a - s

@@ -119,8 +119,17 @@ of each), the command the d-zones let through is also checked against it:
    (action "slowed"); when none is, the safety stop is latched as in Z3 (the
    verdict's ``path`` says "blocked").
 
+5. The LiDAR's lowest laser (-15 deg, 0.36 m up) passes over a low obstacle once
+   the rover is close: a 0.2 m box by the wall is lost from the scan inside about
+   0.6 m (``Scan.blind_m``, per point from its height), just when the rover's side
+   or swinging rear passes it (the campaign's closest pass, 3 mm, was such a box).
+   Points within ``memory_m`` are therefore remembered from period to period,
+   moved by the measured motion, while they are inside their own blind range;
+   beyond it the present scan is authoritative.
+
 With the base's feedback missing (no fresh 0x221) the prediction starts from
-``unknown_speed_mps`` (the Scout Mini's top speed).  A stop command (0, 0) is
+``unknown_speed_mps`` (the Scout Mini's top speed); points are deskewed with the
+last measured motion.  A stop command (0, 0) is
 never checked: nothing better is left to do.
 """
 
@@ -188,6 +197,7 @@ class ZoneConfig:
     path_dt_s: float = 0.02
     path_scales: tuple[float, ...] = (0.75, 0.5, 0.25)
     unknown_speed_mps: float = 3.0
+    memory_m: float = 1.5  # remember scan points this near while the LiDAR cannot see them (0: off)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "front_m", _triple("front_m", self.front_m))
@@ -225,7 +235,7 @@ class ZoneConfig:
             raise ValueError(f"ZoneConfig.path_dt_s: at most 0.1 s (the swept footprint is sampled at it), "
                              f"got {self.path_dt_s!r}")
         for name in ("rotation_clearance_m", "moving_mps", "overhang_m", "half_width_m", "side_hit_deg",
-                     "front_hit_deg", "path_margin_m", "reaction_s", "scan_lag_s", "unknown_speed_mps"):
+                     "front_hit_deg", "path_margin_m", "reaction_s", "scan_lag_s", "unknown_speed_mps", "memory_m"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"ZoneConfig.{name}: a finite number >= 0, got {v!r}")
@@ -373,22 +383,40 @@ def first_contact(poses: np.ndarray, xy: np.ndarray, inflate: np.ndarray, cfg: Z
 
 @dataclass(frozen=True)
 class PathObstacles:
-    """Scan points in the present rover frame, with the footprint inflation each one needs."""
+    """Scan points in the present rover frame, with the footprint inflation each one needs and the range
+    inside which the LiDAR no longer sees each (``Scan.blind_m``; inf when the scan does not say)."""
 
     xy: np.ndarray
     inflate: np.ndarray
+    blind: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.blind is None:
+            object.__setattr__(self, "blind", np.full(len(self.xy), np.inf))
+
+    def __len__(self) -> int:
+        return len(self.xy)
+
+    def select(self, mask: np.ndarray) -> "PathObstacles":
+        return PathObstacles(self.xy[mask], self.inflate[mask], self.blind[mask])
+
+    @classmethod
+    def concat(cls, a: "PathObstacles", b: "PathObstacles") -> "PathObstacles":
+        return cls(np.concatenate([a.xy, b.xy]), np.concatenate([a.inflate, b.inflate]),
+                   np.concatenate([a.blind, b.blind]))
 
     @classmethod
     def from_scan(cls, scan: Any, v: float, w: float, cfg: ZoneConfig, max_range_m: float = 6.0) -> "PathObstacles":
         """From a ``safe_vm.rover.lidar.Scan`` (or anything with its ``points``, ``ages_s``, ``sector_deg``)."""
         mask, xy = scan.points(max_range_m)
         ages = scan.ages_s(cfg.scan_lag_s)[mask]
+        blind = np.asarray(getattr(scan, "blind_m", np.full(len(mask), np.inf)), dtype=np.float64)[mask]
         ok = np.isfinite(ages)
-        xy, ages = xy[ok], ages[ok]
+        xy, ages, blind = xy[ok], ages[ok], blind[ok]
         xy = deskew(xy, ages, v, w)
         r = np.hypot(xy[:, 0], xy[:, 1])
         inflate = cfg.path_margin_m + r * math.sin(math.radians(float(scan.sector_deg)) / 2.0)
-        return cls(xy, inflate)
+        return cls(xy, inflate, blind)
 
 
 def path_verdict(obstacles: PathObstacles, command: tuple[float, float], v0: float, w0: float,
@@ -438,6 +466,10 @@ class SafetyZones:
         self.latched_at_ns: int | None = None
         self.stops = 0
         self.acks = 0
+        self._motion = (0.0, 0.0)  # the last measured (v, omega): deskews the scan and the memory
+        self._memory: PathObstacles | None = None
+        self._memory_ns: int | None = None
+        self.remembered = 0  # points of the last period that came from the memory
 
     def certify(self, d: Sequence[float], proposed: Sequence[float], v_measured: float = 0.0,
                 now_ns: int = 0, *, scan: Any = None,
@@ -451,14 +483,17 @@ class SafetyZones:
         """
         cmd, verdict = self._certify_d(d, proposed, v_measured, now_ns)
         cfg = self.config
-        if (not cfg.path_check or scan is None or verdict.latched or verdict.action == "invalid"
-                or cmd == (0.0, 0.0)):
+        if not cfg.path_check or scan is None:
             return cmd, verdict
-        vm = float(v_measured)
+        vm, wm = float(v_measured), float(omega_measured)
+        if math.isfinite(vm) and math.isfinite(wm):
+            self._motion = (vm, wm)
+        obstacles = self._observe(scan, now_ns)
+        if verdict.latched or verdict.action == "invalid" or cmd == (0.0, 0.0):
+            return cmd, verdict
+        # the prediction starts from the measured motion; unknown: the top speed, turning as commanded
         v0 = vm if math.isfinite(vm) else cfg.unknown_speed_mps
-        wm = float(omega_measured)
         w0 = wm if math.isfinite(wm) else cmd[1]
-        obstacles = PathObstacles.from_scan(scan, v0, w0, cfg)
         path, cmd2, contact = path_verdict(obstacles, cmd, v0, w0, cfg)
         if path == "clear":
             return cmd, replace(verdict, path="clear")
@@ -509,6 +544,32 @@ class SafetyZones:
                 return (v2, w2), ZoneVerdict(zone, zf, zl, "capped", cap, False)
             return (v, w), ZoneVerdict(zone, zf, zl, "pass", cap, False)
         return (v, w), ZoneVerdict(zone, zf, zl, "capped" if reversed_cut else "pass", None, False)
+
+    def _observe(self, scan: Any, now_ns: int) -> PathObstacles:
+        """This period's scan points plus the remembered ones the LiDAR can no longer see (module docstring).
+
+        Points (deskewed with the last measured motion) within ``memory_m`` are kept from period to period,
+        moved by the motion since, for as long as they are inside their own blind range; beyond it the
+        present scan is authoritative (it shows the obstacle, or the space through it).
+        """
+        cfg = self.config
+        v, w = self._motion
+        now = PathObstacles.from_scan(scan, v, w, cfg)
+        if cfg.memory_m <= 0:
+            return now
+        seen = now
+        if self._memory is not None and len(self._memory) and self._memory_ns is not None:
+            dt = max(0.0, (int(now_ns) - self._memory_ns) / 1e9)
+            mem = self._memory
+            xy = deskew(mem.xy, np.full(len(mem), dt), v, w)
+            r = np.hypot(xy[:, 0], xy[:, 1])
+            kept = PathObstacles(xy, mem.inflate, mem.blind).select((r < mem.blind) & (r <= cfg.memory_m))
+            self.remembered = len(kept)
+            seen = PathObstacles.concat(now, kept)
+        r = np.hypot(seen.xy[:, 0], seen.xy[:, 1])
+        self._memory = seen.select(r <= cfg.memory_m + 0.5)  # what may enter its blind range by the next period
+        self._memory_ns = int(now_ns)
+        return seen
 
     def acknowledge(self, now_ns: int = 0) -> bool:
         """The operator's acknowledgement: clears a latched stop; True if there was one."""

@@ -266,7 +266,10 @@ def scan_from(segments, pose=(0.0, 0.0, 0.0), ages_s=0.0, sector_deg=1.0, step_d
             k = np.flatnonzero(sel)[np.argmin(r[sel])]
             ranges[j], pt_angles[j] = r[k], rel[k]
     latest = 1_000_000.0
-    return Scan(angles, ranges, pt_angles, np.full(n, latest - ages_s * 1e6), sector_deg, max_range, latest)
+    # a 2D scanner: every surface seen however near (blind range 0)
+    return Scan(angles_deg=angles, ranges_m=ranges, point_angles_deg=pt_angles, point_heights_m=np.full(n, 0.3),
+                blind_m=np.zeros(n), stamp_us=np.full(n, latest - ages_s * 1e6), sector_deg=sector_deg,
+                no_return_m=max_range, latest_us=latest)
 
 
 def box_segments(cx, cy, half):
@@ -428,3 +431,49 @@ def test_unknown_speed_in_z3_latches_unless_the_request_is_a_full_stop():
     # with feedback again: a standing rover rotates, a rolling one is stopped
     assert z.certify(d(front=0.9), (0.0, 1.0), v_measured=0.0)[1].action == "rotate_only"
     assert z.certify(d(front=0.9), (0.0, 0.0), v_measured=0.4)[1].action == "stop"
+
+
+def pass_low_box(cfg, gap=0.06, v=0.6, turn=-1.0, t_max=4.0):
+    """The real VLP-16 chain in closed loop: the rover passes a 0.2 m high box by the left wall with ``gap``
+    between its side and the box, then turns right (its rear swings left, toward the box).
+
+    Each 100 ms period the world's scanner sweeps one revolution from the rover's pose, the safe VM's
+    pre-processing makes d and the sector scan, the zones judge the command. Returns (closest clearance to
+    the box over the run, the zones, the most points remembered in one period).
+    """
+    from plants.rover.geometry import Geometry
+    from plants.rover.lidar import LidarScanner
+    from safe_vm.rover.lidar import LidarBinning, LidarPreprocessor
+
+    height = 0.35
+    wall_y = CFG.half_width_m + gap + 0.25
+    box = [1.5, wall_y - 0.125, 0.0, 0.48, 0.25, 0.2]
+    walls = [[-3.0, wall_y, 8.0, wall_y], [-3.0, -1.3, 8.0, -1.3]]
+    scanner = LidarScanner(Geometry(walls=walls, wall_height=2.0, boxes=[box]), height)
+    pre = LidarPreprocessor(LidarBinning(sensor_height_m=height))
+    zones = SafetyZones(cfg)
+    segs = np.array([[w[:2], w[2:]] for w in walls])
+    s = (0.0, 0.0, 0.0, v, 0.0)
+    closest, remembered = math.inf, 0
+    for k in range(int(round(t_max / PERIOD))):
+        t0, t1 = k * 100_000_000, (k + 1) * 100_000_000
+        pre.feed(p.payload for p in scanner.packets_between(t0, t1, s[:3]))
+        want = (v, 0.0) if s[0] < 1.6 else (v, turn)
+        u, _ = zones.certify(pre.reading().d, want, v_measured=s[3], omega_measured=s[4], now_ns=t1,
+                             scan=pre.scan())
+        remembered = max(remembered, zones.remembered)
+        for _ in range(int(round(PERIOD / DT))):
+            s = V.step(s, u, DT)
+            closest = min(closest, C.clearance(s[:3], segs, np.array([box])))
+    return closest, zones, remembered
+
+
+def test_a_low_box_lost_from_the_scan_beside_the_rover_is_remembered():
+    # 0.2 m high: the lowest laser passes over it inside ~0.6 m, while the rover's side passes it
+    closest, zones, remembered = pass_low_box(CFG)
+    assert remembered > 0  # the box's points were kept after the scan lost them
+    assert closest > CFG.path_margin_m  # the turn that swings the rear toward it is not allowed
+    assert zones.stops == 1
+    # without the memory the same turn is allowed: the rear passes the box at about 1 cm
+    closest_off, zones_off, _ = pass_low_box(ZoneConfig(memory_m=0.0))
+    assert closest_off < 0.03 and zones_off.stops == 0
