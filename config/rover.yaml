@@ -47,7 +47,10 @@ vms:
         corner_m: [3.5, 2.2, 0.8]     # predicted front-corner paths
         caps_mps: [1.5, 1.0]          # Z1, Z2 speed caps (paper)
         omega_caps_radps: [1.0, 1.0]
-      lidar: {sensor_height_m: 0.35}
+        path_check: true              # beyond the paper: the command's swept footprint vs the 1 deg sector scan
+        path_margin_m: 0.05           # clearance the swept footprint keeps from every point
+        memory_m: 1.5                 # remember points this near that the lowest laser no longer sees
+      lidar: {sensor_height_m: 0.35, scan_sector_deg: 1.0}
     supervision:
       heartbeat_ms: 100
       timeout_ms: 1000
