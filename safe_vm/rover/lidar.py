@@ -67,6 +67,7 @@ import numpy as np
 from emulator.codecs import vlp16
 
 BIN_CENTRES_DEG = (-45.0, 0.0, 45.0)
+SURFACE_M = 0.1  # kept points this close (horizontally) to a sector's nearest belong to its surface (its top height)
 _PERIOD_US = vlp16.PACKET_PERIOD_NS / 1000.0
 _GAP_US = 1.5 * _PERIOD_US
 
@@ -197,8 +198,9 @@ class Scan:
     ``angles_deg`` sector centres counter-clockwise from x (the decoder's frame, like d's bins);
     ``ranges_m`` the minimum horizontal range of the kept points of that sector's last complete pass
     (``no_return_m`` when it held none) and ``point_angles_deg`` that nearest point's own angle (the centre
-    for an empty sector), ``point_heights_m`` its height above the floor and ``blind_m`` the horizontal range
-    inside which the lowest laser passes over that height (a point that close is no longer seen: the sensor
+    for an empty sector), ``point_heights_m`` the top of that surface as seen (the highest kept point within
+    ``SURFACE_M`` of the nearest, above the floor) and ``blind_m`` the horizontal range inside which the
+    lowest laser passes over that height (a point that close is no longer seen: the sensor
     cannot tell it is still there from the scan alone); ``stamp_us`` the device time (us since the top of the hour) of the
     pass (of its nearest point; of the sweep for an empty sector), -1 before the first; ``sector_deg`` the
     width; ``latest_us`` the device time of the newest packet fed.
@@ -307,6 +309,7 @@ class SectorScan:
         self._open_u[fs] = uq[fresh]
         self._enter_t[fs] = time_us[first[fresh]]
         self._min_h[fs] = np.inf
+        self._min_z[fs] = 0.0
         if keep.any():
             u, h, t, a, z = u_all[keep], horiz[keep], time_us[keep], alpha_u[keep], z_floor[keep]
             order = np.argsort(u, kind="stable")
@@ -316,10 +319,20 @@ class SectorScan:
             gid = np.repeat(np.arange(len(starts)), np.diff(np.append(starts, len(u))))
             pos = np.flatnonzero(h == gmin[gid])
             pos = pos[np.concatenate([[True], gid[pos][1:] != gid[pos][:-1]])]  # the first nearest per sector
+            # the top of the nearest surface: the highest kept point within SURFACE_M of the sector's minimum
+            ztop = np.maximum.reduceat(np.where(h <= gmin[gid] + SURFACE_M, z, -np.inf), starts)
             gs = np.mod(u[pos], n)
-            better = (self._open_u[gs] == u[pos]) & (h[pos] < self._min_h[gs])
+            held = self._open_u[gs] == u[pos]
+            old_h, old_z = self._min_h[gs], self._min_z[gs]
+            better = held & (h[pos] < old_h)
+            # same surface as the pass's nearest so far (within SURFACE_M): its top is the higher of the two
+            same = held & (np.abs(h[pos] - old_h) <= SURFACE_M)
+            top = np.where(same, np.maximum(ztop, old_z), ztop)
             bs, bp = gs[better], pos[better]
-            self._min_h[bs], self._min_t[bs], self._min_a[bs], self._min_z[bs] = h[bp], t[bp], a[bp], z[bp]
+            self._min_h[bs], self._min_t[bs], self._min_a[bs] = h[bp], t[bp], a[bp]
+            self._min_z[bs] = top[better]
+            keep_top = same & ~better
+            self._min_z[gs[keep_top]] = top[keep_top]
         u_done = int(math.floor(float(alpha_u.max()) / self.w)) - 1
         if self._done_u is None:
             self._done_u = int(u_all[0]) - 1  # the sector the stream starts in is partial

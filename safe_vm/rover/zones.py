@@ -124,8 +124,9 @@ of each), the command the d-zones let through is also checked against it:
    0.6 m (``Scan.blind_m``, per point from its height), just when the rover's side
    or swinging rear passes it (the campaign's closest pass, 3 mm, was such a box).
    Points within ``memory_m`` are therefore remembered from period to period,
-   moved by the measured motion, while they are inside their own blind range;
-   beyond it the present scan is authoritative.
+   moved by the measured motion, while they are inside their own blind range
+   (from the top of their surface: a wall's points, seen up to 0.5 m, never are)
+   and for at most ``memory_s``; beyond it the present scan is authoritative.
 
 With the base's feedback missing (no fresh 0x221) the prediction starts from
 ``unknown_speed_mps`` (the Scout Mini's top speed); points are deskewed with the
@@ -198,6 +199,7 @@ class ZoneConfig:
     path_scales: tuple[float, ...] = (0.75, 0.5, 0.25)
     unknown_speed_mps: float = 3.0
     memory_m: float = 1.5  # remember scan points this near while the LiDAR cannot see them (0: off)
+    memory_s: float = 3.0  # ... for at most this long (odometry drift)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "front_m", _triple("front_m", self.front_m))
@@ -235,7 +237,8 @@ class ZoneConfig:
             raise ValueError(f"ZoneConfig.path_dt_s: at most 0.1 s (the swept footprint is sampled at it), "
                              f"got {self.path_dt_s!r}")
         for name in ("rotation_clearance_m", "moving_mps", "overhang_m", "half_width_m", "side_hit_deg",
-                     "front_hit_deg", "path_margin_m", "reaction_s", "scan_lag_s", "unknown_speed_mps", "memory_m"):
+                     "front_hit_deg", "path_margin_m", "reaction_s", "scan_lag_s", "unknown_speed_mps", "memory_m",
+                     "memory_s"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"ZoneConfig.{name}: a finite number >= 0, got {v!r}")
@@ -389,21 +392,24 @@ class PathObstacles:
     xy: np.ndarray
     inflate: np.ndarray
     blind: np.ndarray | None = None
+    age_s: np.ndarray | None = None  # since the scan last showed the point (0: in this period's scan)
 
     def __post_init__(self) -> None:
         if self.blind is None:
             object.__setattr__(self, "blind", np.full(len(self.xy), np.inf))
+        if self.age_s is None:
+            object.__setattr__(self, "age_s", np.zeros(len(self.xy)))
 
     def __len__(self) -> int:
         return len(self.xy)
 
     def select(self, mask: np.ndarray) -> "PathObstacles":
-        return PathObstacles(self.xy[mask], self.inflate[mask], self.blind[mask])
+        return PathObstacles(self.xy[mask], self.inflate[mask], self.blind[mask], self.age_s[mask])
 
     @classmethod
     def concat(cls, a: "PathObstacles", b: "PathObstacles") -> "PathObstacles":
         return cls(np.concatenate([a.xy, b.xy]), np.concatenate([a.inflate, b.inflate]),
-                   np.concatenate([a.blind, b.blind]))
+                   np.concatenate([a.blind, b.blind]), np.concatenate([a.age_s, b.age_s]))
 
     @classmethod
     def from_scan(cls, scan: Any, v: float, w: float, cfg: ZoneConfig, max_range_m: float = 6.0) -> "PathObstacles":
@@ -563,7 +569,9 @@ class SafetyZones:
             mem = self._memory
             xy = deskew(mem.xy, np.full(len(mem), dt), v, w)
             r = np.hypot(xy[:, 0], xy[:, 1])
-            kept = PathObstacles(xy, mem.inflate, mem.blind).select((r < mem.blind) & (r <= cfg.memory_m))
+            age = mem.age_s + dt
+            kept = PathObstacles(xy, mem.inflate, mem.blind, age).select(
+                (r < mem.blind) & (r <= cfg.memory_m) & (age <= cfg.memory_s))
             self.remembered = len(kept)
             seen = PathObstacles.concat(now, kept)
         r = np.hypot(seen.xy[:, 0], seen.xy[:, 1])
