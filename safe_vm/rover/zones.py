@@ -126,7 +126,9 @@ of each), the command the d-zones let through is also checked against it:
    Points within ``memory_m`` are therefore remembered from period to period,
    moved by the measured motion, while they are inside their own blind range
    (from the top of their surface: a wall's points, seen up to 0.5 m, never are)
-   and for at most ``memory_s``; beyond it the present scan is authoritative.
+   and until the rover has moved ``memory_travel_m`` since (odometry drifts with
+   motion; standing still at a latched stop the memory holds); beyond its blind
+   range the present scan is authoritative.
 
 With the base's feedback missing (no fresh 0x221) the prediction starts from
 ``unknown_speed_mps`` (the Scout Mini's top speed); points are deskewed with the
@@ -199,7 +201,7 @@ class ZoneConfig:
     path_scales: tuple[float, ...] = (0.75, 0.5, 0.25)
     unknown_speed_mps: float = 3.0
     memory_m: float = 1.5  # remember scan points this near while the LiDAR cannot see them (0: off)
-    memory_s: float = 3.0  # ... for at most this long (odometry drift)
+    memory_travel_m: float = 3.0  # ... until the rover has moved this far since it was seen (odometry drift)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "front_m", _triple("front_m", self.front_m))
@@ -238,7 +240,7 @@ class ZoneConfig:
                              f"got {self.path_dt_s!r}")
         for name in ("rotation_clearance_m", "moving_mps", "overhang_m", "half_width_m", "side_hit_deg",
                      "front_hit_deg", "path_margin_m", "reaction_s", "scan_lag_s", "unknown_speed_mps", "memory_m",
-                     "memory_s"):
+                     "memory_travel_m"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"ZoneConfig.{name}: a finite number >= 0, got {v!r}")
@@ -320,6 +322,9 @@ def classify(d: Sequence[float], cfg: ZoneConfig) -> tuple[Zone, Zone, Zone]:
     return Zone(max(zf, zl)), zf, zl
 
 
+ROTATION_ARM_M = 0.43  # the footprint's circumradius: how far a rotation moves its corners, per rad
+
+
 def predict_poses(v0: float, w0: float, command: Sequence[float], cfg: ZoneConfig,
                   t_max_s: float = 6.0) -> np.ndarray:
     """Predicted poses (k, 3) = (x, y, heading) in the present rover frame, every ``path_dt_s`` from now.
@@ -392,24 +397,24 @@ class PathObstacles:
     xy: np.ndarray
     inflate: np.ndarray
     blind: np.ndarray | None = None
-    age_s: np.ndarray | None = None  # since the scan last showed the point (0: in this period's scan)
+    travel_m: np.ndarray | None = None  # the rover's motion since the scan last showed the point
 
     def __post_init__(self) -> None:
         if self.blind is None:
             object.__setattr__(self, "blind", np.full(len(self.xy), np.inf))
-        if self.age_s is None:
-            object.__setattr__(self, "age_s", np.zeros(len(self.xy)))
+        if self.travel_m is None:
+            object.__setattr__(self, "travel_m", np.zeros(len(self.xy)))
 
     def __len__(self) -> int:
         return len(self.xy)
 
     def select(self, mask: np.ndarray) -> "PathObstacles":
-        return PathObstacles(self.xy[mask], self.inflate[mask], self.blind[mask], self.age_s[mask])
+        return PathObstacles(self.xy[mask], self.inflate[mask], self.blind[mask], self.travel_m[mask])
 
     @classmethod
     def concat(cls, a: "PathObstacles", b: "PathObstacles") -> "PathObstacles":
         return cls(np.concatenate([a.xy, b.xy]), np.concatenate([a.inflate, b.inflate]),
-                   np.concatenate([a.blind, b.blind]), np.concatenate([a.age_s, b.age_s]))
+                   np.concatenate([a.blind, b.blind]), np.concatenate([a.travel_m, b.travel_m]))
 
     @classmethod
     def from_scan(cls, scan: Any, v: float, w: float, cfg: ZoneConfig, max_range_m: float = 6.0) -> "PathObstacles":
@@ -569,9 +574,10 @@ class SafetyZones:
             mem = self._memory
             xy = deskew(mem.xy, np.full(len(mem), dt), v, w)
             r = np.hypot(xy[:, 0], xy[:, 1])
-            age = mem.age_s + dt
-            kept = PathObstacles(xy, mem.inflate, mem.blind, age).select(
-                (r < mem.blind) & (r <= cfg.memory_m) & (age <= cfg.memory_s))
+            # odometry drifts with motion, not with time: standing still, the memory holds
+            travel = mem.travel_m + (abs(v) + ROTATION_ARM_M * abs(w)) * dt
+            kept = PathObstacles(xy, mem.inflate, mem.blind, travel).select(
+                (r < mem.blind) & (r <= cfg.memory_m) & (travel <= cfg.memory_travel_m))
             self.remembered = len(kept)
             seen = PathObstacles.concat(now, kept)
         r = np.hypot(seen.xy[:, 0], seen.xy[:, 1])
