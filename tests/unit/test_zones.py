@@ -477,3 +477,43 @@ def test_a_low_box_lost_from_the_scan_beside_the_rover_is_remembered():
     # without the memory the same turn is allowed: the rear passes the box at about 1 cm
     closest_off, zones_off, _ = pass_low_box(ZoneConfig(memory_m=0.0))
     assert closest_off < 0.03 and zones_off.stops == 0
+
+
+class _PointScan:
+    """A scan-like object holding given points (all fresh), for the memory's bookkeeping."""
+
+    sector_deg = 1.0
+
+    def __init__(self, xy=(), blind=()):
+        self.xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        self.blind_m = np.asarray(blind, dtype=float)
+
+    def points(self, max_range_m=math.inf):
+        m = np.hypot(self.xy[:, 0], self.xy[:, 1]) <= max_range_m
+        return m, self.xy[m]
+
+    def ages_s(self, lag_s=0.0):
+        return np.full(len(self.xy), lag_s)
+
+
+def test_memory_keeps_a_lost_point_moved_by_the_motion_until_the_rover_has_travelled_too_far():
+    z = SafetyZones(ZoneConfig(memory_travel_m=0.5, scan_lag_s=0.0))
+    far = (50.0, 50.0, 50.0)
+    z.certify(far, (0.0, 0.0), v_measured=0.0, omega_measured=0.0, now_ns=0,
+              scan=_PointScan([[0.2, 0.45]], [0.7]))  # seen once, inside its 0.7 m blind range
+    # standing still for 10 s with the point gone from the scan: still remembered, where it was
+    z.certify(far, (0.0, 0.0), v_measured=0.0, omega_measured=0.0, now_ns=10_000_000_000, scan=_PointScan())
+    assert z.remembered == 1
+    np.testing.assert_allclose(z._memory.xy, [[0.2, 0.45]], atol=1e-12)
+    # driving at 1 m/s: moved back by 0.1 m per period, dropped once 0.5 m have been travelled
+    kept = []
+    for k in range(1, 8):
+        z.certify(far, (1.0, 0.0), v_measured=1.0, omega_measured=0.0, now_ns=10_000_000_000 + k * 100_000_000,
+                  scan=_PointScan())
+        kept.append(z.remembered)
+    assert kept == [1, 1, 1, 1, 1, 0, 0]
+    # a point outside its blind range is not remembered: the scan, which no longer shows it, is authoritative
+    z2 = SafetyZones()
+    z2.certify(far, (0.0, 0.0), v_measured=0.0, omega_measured=0.0, now_ns=0, scan=_PointScan([[1.0, 0.4]], [0.7]))
+    z2.certify(far, (0.0, 0.0), v_measured=0.0, omega_measured=0.0, now_ns=100_000_000, scan=_PointScan())
+    assert z2.remembered == 0
