@@ -202,7 +202,7 @@ class RoverSafe(Component):
         self.commands_sent = 0
         self.commands_refused = 0
         self.stop_latency: list[dict[str, Any]] = []
-        self.path_periods = {"clear": 0, "slowed": 0, "blocked": 0}
+        self.path_periods = {"clear": 0, "slowed": 0, "blocked": 0, "unknown": 0}
         self.path_stops = 0
         self.node_ns: deque[int] = deque(maxlen=SAMPLES)
         self.cpu_ns: deque[int] = deque(maxlen=SAMPLES)

@@ -82,10 +82,11 @@ Three refinements the paper leaves open:
   starts rotating on itself" at the QR code, near the end wall) is allowed with
   v = 0 while every distance stays above ``rotation_clearance_m`` (the
   footprint's circumradius, 0.43 m, plus margin); otherwise it stops too.  An
-  unknown speed (no fresh 0x221) counts as moving, except for a full stop request
-  (0, 0), which is applied without latching ("hold"): nothing safer exists, and the
-  next period with the base's feedback decides (a 120 ms stall of the safe VM on a
-  loaded host otherwise latched a stop while the rover was spinning at the QR code).
+  unknown speed (no fresh 0x221) with a forward request stops as moving; without one
+  (a stop, or the rotation at the QR code) (0, 0) is applied without latching
+  ("hold"): nothing safer exists, and the next period with the base's feedback
+  decides (a 120 ms stall on a loaded host otherwise latched a stop while the rover
+  was spinning at the QR code).
 
 The stop is latched: until ``acknowledge`` every command is (0, 0).  An
 acknowledgement while still in Z3 with a forward request latches again at once.
@@ -130,10 +131,12 @@ of each), the command the d-zones let through is also checked against it:
    motion; standing still at a latched stop the memory holds); beyond its blind
    range the present scan is authoritative.
 
-With the base's feedback missing (no fresh 0x221) the prediction starts from
-``unknown_speed_mps`` (the Scout Mini's top speed); points are deskewed with the
-last measured motion.  A stop command (0, 0) is
-never checked: nothing better is left to do.
+With the base's feedback missing (no fresh 0x221) no motion can be predicted, so
+no motion command is certified: (0, 0) is applied for that period, not latched
+("hold", path "unknown"; a stop cannot be made safer, and latching would turn a
+feedback dropout into an operator call: on this 2-core host the SLCAN path
+sometimes delivers no 0x221 for over 100 ms); points are deskewed with the last
+measured motion.  A stop command (0, 0) is never checked: nothing better is left.
 """
 
 from __future__ import annotations
@@ -199,7 +202,6 @@ class ZoneConfig:
     accel_mps2: float = 1.5  # the drive's acceleration limit (accel_max)
     path_dt_s: float = 0.02
     path_scales: tuple[float, ...] = (0.75, 0.5, 0.25)
-    unknown_speed_mps: float = 3.0
     memory_m: float = 1.5  # remember scan points this near while the LiDAR cannot see them (0: off)
     memory_travel_m: float = 3.0  # ... until the rover has moved this far since it was seen (odometry drift)
 
@@ -239,7 +241,7 @@ class ZoneConfig:
             raise ValueError(f"ZoneConfig.path_dt_s: at most 0.1 s (the swept footprint is sampled at it), "
                              f"got {self.path_dt_s!r}")
         for name in ("rotation_clearance_m", "moving_mps", "overhang_m", "half_width_m", "side_hit_deg",
-                     "front_hit_deg", "path_margin_m", "reaction_s", "scan_lag_s", "unknown_speed_mps", "memory_m",
+                     "front_hit_deg", "path_margin_m", "reaction_s", "scan_lag_s", "memory_m",
                      "memory_travel_m"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
@@ -454,7 +456,8 @@ class ZoneVerdict:
     action: str  # "pass" | "capped" | "slowed" | "rotate_only" | "hold" | "stop" (latched now) | "stopped" | "invalid"
     cap_mps: float | None = None
     latched: bool = False
-    path: str = "off"  # the swept-path check: "off" (no scan / disabled / not run), "clear", "slowed", "blocked"
+    path: str = "off"  # swept-path check: "off" (no scan / disabled / not run), "clear", "slowed", "blocked",
+    # "unknown" (no fresh motion feedback: nothing certified, (0, 0) held)
     contact_s: float | None = None  # predicted time to contact of the command before the path check changed it
 
     @property
@@ -502,10 +505,9 @@ class SafetyZones:
         obstacles = self._observe(scan, now_ns)
         if verdict.latched or verdict.action == "invalid" or cmd == (0.0, 0.0):
             return cmd, verdict
-        # the prediction starts from the measured motion; unknown: the top speed, turning as commanded
-        v0 = vm if math.isfinite(vm) else cfg.unknown_speed_mps
-        w0 = wm if math.isfinite(wm) else cmd[1]
-        path, cmd2, contact = path_verdict(obstacles, cmd, v0, w0, cfg)
+        if not (math.isfinite(vm) and math.isfinite(wm)):
+            return (0.0, 0.0), replace(verdict, action="hold", cap_mps=0.0, path="unknown")
+        path, cmd2, contact = path_verdict(obstacles, cmd, vm, wm, cfg)
         if path == "clear":
             return cmd, replace(verdict, path="clear")
         if path == "slowed":
@@ -534,9 +536,10 @@ class SafetyZones:
             v, reversed_cut = 0.0, True
         if zone is Zone.Z3:
             known = math.isfinite(float(v_measured))
-            if not known and v == 0.0 and w == 0.0:
-                # a full stop with the motion unknown (no fresh 0x221): it cannot be made safer, and latching
-                # would turn a feedback dropout into an operator call; the next period with feedback decides
+            if not known and v == 0.0:
+                # no forward request, the motion unknown (no fresh 0x221): stop this period without latching --
+                # (0, 0) cannot be made safer, and a latch would turn a feedback dropout into an operator call;
+                # the next period with feedback decides (a rotation needs a known standstill)
                 return (0.0, 0.0), ZoneVerdict(zone, zf, zl, "hold", 0.0, False)
             vm = float(v_measured) if known else math.inf
             moving = v > 0.0 or vm > cfg.moving_mps

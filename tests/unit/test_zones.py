@@ -364,12 +364,15 @@ def test_deskewing_uses_the_points_age():
     assert SafetyZones().certify(dd, (1.5, 0.0), v_measured=1.5, omega_measured=0.0, scan=old)[1].path == "blocked"
 
 
-def test_unknown_base_speed_is_predicted_at_the_top_speed():
-    wall = np.array([[[1.8, -5.0], [1.8, 5.0]]])
+def test_without_motion_feedback_no_motion_is_certified_and_nothing_latches():
+    wall = np.array([[[3.0, -5.0], [3.0, 5.0]]])
     sc = scan_from(wall)
     dd = (FAR, 3.0, FAR)
-    assert SafetyZones().certify(dd, (0.5, 0.0), v_measured=0.5, scan=sc)[1].path == "clear"
-    assert SafetyZones().certify(dd, (0.5, 0.0), v_measured=math.inf, scan=sc)[1].path == "blocked"
+    assert SafetyZones().certify(dd, (0.5, 0.0), v_measured=0.5, omega_measured=0.0, scan=sc)[1].path == "clear"
+    z = SafetyZones()
+    (v, w), ver = z.certify(dd, (0.5, 0.0), v_measured=math.inf, omega_measured=math.nan, scan=sc)
+    assert (v, w, ver.action, ver.path, z.latched) == (0.0, 0.0, "hold", "unknown", False)
+    assert z.certify(dd, (0.5, 0.0), v_measured=0.5, omega_measured=0.0, scan=sc)[0] == (0.5, 0.0)  # back
 
 
 def drive_with_scan(segments, pose0, command, cfg=CFG, t_max=6.0, age_s=0.1):
@@ -420,12 +423,12 @@ def test_side_swipe_of_a_box_beside_the_body_is_prevented():
     assert drive_with_scan(box, (0.0, 0.0, 0.0), (0.5, 1.0), ZoneConfig(path_check=False))[0]
 
 
-def test_unknown_speed_in_z3_latches_unless_the_request_is_a_full_stop():
+def test_unknown_speed_in_z3_latches_only_on_a_forward_request():
     z = SafetyZones()
     (v, w), ver = z.certify(d(front=0.9), (0.0, 0.0), v_measured=math.inf)
     assert (v, w, ver.action, z.latched) == (0.0, 0.0, "hold", False)  # nothing safer: no operator call
-    assert z.certify(d(front=0.9), (0.0, 1.0), v_measured=math.inf)[1].action == "stop"  # rotating blind
-    z.acknowledge()
+    (v, w), ver = z.certify(d(front=0.9), (0.0, 1.0), v_measured=math.inf)  # the QR spin, blind: held
+    assert (v, w, ver.action, z.latched) == (0.0, 0.0, "hold", False)
     assert z.certify(d(front=0.9), (0.2, 0.0), v_measured=math.inf)[1].action == "stop"
     z.acknowledge()
     # with feedback again: a standing rover rotates, a rolling one is stopped
