@@ -37,11 +37,18 @@ def _scenario(tmp_path: Path) -> Path:
     return path
 
 
-def test_furuta_hil_run_with_a_serial_monitor_attached(tmp_path):
-    out = tmp_path / "run"
+# A safe VM frozen this long (its 2 ms SafetyMonitor job's worst response) is the machine, not the run: this
+# host is itself a VM, and a burst of hypervisor steal time stops every process, SCHED_FIFO or not (seen in
+# a CI run: 356 ms, the pendulum fell meanwhile). Such a run is retried once, and says so.
+HOST_STALL_US = 100_000
+
+
+def _attempt(tmp_path: Path, out: Path):
     cmd = [sys.executable, "-m", "emulator.cli", "run", str(ROOT / "config" / "partitions.yaml"),
            "--scenario", str(_scenario(tmp_path)), "--runtime", "hil", "--out", str(out)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    replies: list[str] = []
     try:
         link = out / "uart0"
         deadline = time.monotonic() + 60
@@ -53,7 +60,6 @@ def test_furuta_hil_run_with_a_serial_monitor_attached(tmp_path):
             pytest.fail(f"uart0 symlink never appeared; the run said:\n{early}")
         import serial
 
-        lines = []
         with serial.Serial(str(link), 115200, timeout=1) as port:
             # the pty exists while the VMs boot; lines start with the run (100 per second)
             t_end = time.monotonic() + 20
@@ -63,7 +69,6 @@ def test_furuta_hil_run_with_a_serial_monitor_attached(tmp_path):
                     lines.append(raw.decode("ascii", "replace"))
             port.write(b"status\r\n")
             t_end = time.monotonic() + 2
-            replies = []
             while time.monotonic() < t_end:
                 raw = port.readline()
                 if raw.startswith(b"$SHSTA"):
@@ -75,6 +80,26 @@ def test_furuta_hil_run_with_a_serial_monitor_attached(tmp_path):
             proc.kill()
         if proc.stdout is not None and not proc.stdout.closed:
             proc.communicate()
+    return proc, stdout, lines, replies
+
+
+def _host_stall_us(out: Path) -> float:
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+        return float(summary["timing"]["SafetyMonitor"]["response_max_us"])
+    except (OSError, KeyError, TypeError, ValueError):
+        return 0.0
+
+
+def test_furuta_hil_run_with_a_serial_monitor_attached(tmp_path):
+    out = tmp_path / "run"
+    proc, stdout, lines, replies = _attempt(tmp_path, out)
+    stall = _host_stall_us(out)
+    if proc.returncode != 0 and stall > HOST_STALL_US:
+        print(f"\nhost stall: the safe VM's SafetyMonitor waited {stall / 1e3:.0f} ms once (the machine froze it); "
+              "retrying the run once")
+        out = tmp_path / "run-retry"
+        proc, stdout, lines, replies = _attempt(tmp_path, out)
     assert proc.returncode == 0, stdout
     # the Stream task's lines arrive on the serial side with valid checksums (100 per second)
     good = [ln for ln in lines if ln.startswith("$SHFUR")]
