@@ -88,8 +88,9 @@ def main() -> None:
         sdk.SetMotionCommand(args.v, args.w) if args.high_level else sdk.SetMotionCommand(linear_vel=args.v,
                                                                                            angular_vel=args.w)
         time.sleep(0.05)
+        # done once the SDK has read back the motion and the CAN command mode (0x211, every 100 ms)
         if (abs(state.GetLinearVelocity() - args.v) < 1e-9 and abs(state.GetAngularVelocity() - args.w) < 1e-9
-                and time.monotonic() - t0 > 1.0):
+                and state.GetControlMode() == 1):
             break
     c = node.command
     out.update({"mode_after": int(node.mode), "base_command": [c.linear_mps, c.angular_radps],

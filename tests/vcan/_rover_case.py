@@ -46,19 +46,21 @@ BASE_IDS = {0x211, 0x221, 0x311}  # system state, motion state, odometry
 
 def rover_config(tmp_path: Path, *, controller: str | None, camera: bool = False, zenoh: bool = True,
                  rich_app: dict | None = None, world: dict | None = None,
-                 world_entry: str = "plants.rover.world:make", vm_timeout_ms: float | None = None) -> Path:
+                 world_entry: str = "plants.rover.world:make", vm_timeout_ms: float | None = None,
+                 safe_app: dict | None = None) -> Path:
     """config/rover.yaml with the rover apps and world, rewritten to ``tmp_path/rover.yaml`` (hashes recomputed).
 
     ``controller``: the product rich app's (actor | scripted | constant); None: the torch-free
     ``_scripted_rich`` component instead, with ``rich_app`` as its application block.
     ``vm_timeout_ms``: both VMs' heartbeat timeout (supervision.timeout_ms) instead of the layout's.
+    ``safe_app``: fields merged over the safe application block.
     """
     from emulator.trusted_image import sha256_file
 
     cfg = yaml.safe_load((ROOT / "config" / "rover.yaml").read_text())
     safe, rich = cfg["vms"]["safe_vm"], cfg["vms"]["rich_vm"]
     safe["entry_point"] = "safe_vm.apps.rover:make"
-    safe["application"] = {"control_period_ms": 100, "zones": dict(ZONES)}
+    safe["application"] = {"control_period_ms": 100, "zones": dict(ZONES), **(safe_app or {})}
     if controller is None:
         rich["entry_point"] = "_scripted_rich:make"
         rich["application"] = dict(rich_app or {})

@@ -52,9 +52,14 @@ def test_rover_hil_on_vcan0_candump_sees_both_ends_and_the_rover_drives(tmp_path
     # 0.6 m/s straight down the paper course's first leg (8 m to its wall from the start); rich poll 5 ms
     # (the product's default 1 ms): it shares an emulated CPU with the world, and 5 ms is well inside the
     # safe node's 50 ms answer window
+    # no sector scan and no swept-path check: under TCG they cost the safe node its period (the node ran
+    # 136 ms per 100 ms period with them, its polls late, the base's 0x221 "stale", the rover held at (0, 0));
+    # this test is about the kernel CAN stack, the path check has its own tests
     config = rc.rover_config(tmp_path, controller=None, camera=False, zenoh=False,
                              rich_app={"constant": [V_CMD, 0.0], "poll_us": 5000},
-                             vm_timeout_ms=HEARTBEAT_TIMEOUT_MS)
+                             vm_timeout_ms=HEARTBEAT_TIMEOUT_MS,
+                             safe_app={"zones": {**rc.ZONES, "path_check": False},
+                                       "lidar": {"sensor_height_m": 0.35, "scan_sector_deg": 0}})
     capture = rc.RunCapture(boot_timeout_s=BOOT_TIMEOUT_S, stop_grace_s=STOP_GRACE_S)
     console: list[str] = []
     dump = CandumpToFile(tmp_path / "candump.log")

@@ -50,7 +50,7 @@ def test_vendor_sdk_on_can0_detects_v2_and_drives_the_emulated_base(tmp_path, ca
     print(f"\nvendor SDK on {can0}: {result}")
     assert result["version"] == 2 and result["mode_after"] == 1
     assert result["base_command"] == pytest.approx([0.4, 0.25])
-    assert (result["sdk_linear"], result["sdk_angular"]) == (0.4, 0.25)
+    assert (result["sdk_linear"], result["sdk_angular"], result["sdk_control_mode"]) == (0.4, 0.25, 1)
     frames = [ln.split()[2] for ln in lines if f" {can0} " in ln]
     ids = {f.split("#")[0] for f in frames}
     assert {"421", "111", "221", "241", "211", "311"} <= ids, sorted(ids)
