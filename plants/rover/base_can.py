@@ -18,9 +18,10 @@ Facts from reference/agilex_scout_can.md (sections cited as "section N"):
   vendor's Python SDK (pyagxrobots) detects protocol V2 only from 0x241, so without it
   that SDK never leaves its detection loop.  The sticks never drive the base.
 * The groups are staggered by ``stagger_ms`` (0x221 at power-on, then 0x241, 0x251-0x254,
-  0x261-0x264, 0x311 and 0x211 4, 8 ... 20 ms later) rather than sent in one burst: a controller spreads its transmissions, and the Python SDK's
-  detection loop reads with a 10 ms timeout and crashes on the first gap longer than
-  that (it dereferences the None of a timed-out ``recv``).
+  0x261-0x264, 0x311 and 0x211 4, 8 ... 20 ms later) rather than sent in one burst: a
+  controller spreads its transmissions, and the Python SDK's detection loop reads with a
+  10 ms timeout and crashes on the first gap longer than that (it dereferences the None
+  of a timed-out ``recv``).
 * Communication protection (section 4): after a 0x111 has been received, if no next
   one arrives within 500 ms the base sets its speed to 0.  It reports this in 0x211 as
   error code 0x0200 "high-level (host) communication" (SDK masks, section 3) and, our

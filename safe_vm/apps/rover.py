@@ -299,15 +299,13 @@ class RoverSafe(Component):
         fresh = ans is not None
         if mode == "STALE":
             self.stale_periods += 1
-        # unknown speed (no recent 0x221) counts as moving: the zones then stop rather than allow a rotation
+        # unknown motion (no recent 0x221): inf / NaN, the zones then certify no motion (safe_vm.rover.zones)
         motion_fresh = self.driver.motion_fresh(now_ns)
         v_meas = self.driver.measured[0] if motion_fresh else math.inf
         w_meas = self.driver.measured[1] if motion_fresh else math.nan
         proposed = ans if fresh else (0.0, 0.0)
         if all(math.isfinite(x) for x in proposed):
-            # what the base would execute (the driver's clamp): the zones judge and predict that command
-            proposed = (max(-self.p.max_linear_mps, min(self.p.max_linear_mps, proposed[0])),
-                        max(-self.p.max_angular_radps, min(self.p.max_angular_radps, proposed[1])))
+            proposed = self.driver.clamp(*proposed)  # what the base would execute: the zones judge and predict that
         zone = None
         path, contact = "", math.nan
         if mode == "INIT" or not self.driver.ready:

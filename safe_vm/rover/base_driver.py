@@ -264,13 +264,16 @@ class ScoutBaseDriver:
             self._emit("base_mode_request", now_ns, mode="can_command")
         return ok
 
+    def clamp(self, linear_mps: float, angular_radps: float) -> tuple[float, float]:
+        """(v, omega) limited to the base's ``max_linear_mps`` / ``max_angular_radps``: what a 0x111 carries."""
+        return _clip(linear_mps, self.p.max_linear_mps), _clip(angular_radps, self.p.max_angular_radps)
+
     def set_motion(self, linear_mps: float, angular_radps: float, now_ns: int) -> CommandResult:
         """Send one 0x111 (clamped to the limits); refused with the reason until ``ready``."""
         for name, x in (("linear_mps", linear_mps), ("angular_radps", angular_radps)):
             if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
                 raise ValueError(f"{name}={x!r}: a motion command must be a finite number (0 to stop)")
-        v = _clip(float(linear_mps), self.p.max_linear_mps)
-        w = _clip(float(angular_radps), self.p.max_angular_radps)
+        v, w = self.clamp(float(linear_mps), float(angular_radps))
         cmd = ax.MotionCommand(v, w)
         clamped = v != linear_mps or w != angular_radps
         if not self.ready:

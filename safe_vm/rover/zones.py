@@ -569,10 +569,11 @@ class SafetyZones:
         cfg = self.config
         v, w = self._motion
         now = PathObstacles.from_scan(scan, v, w, cfg)
+        self.remembered = 0
         if cfg.memory_m <= 0:
             return now
         seen = now
-        if self._memory is not None and len(self._memory) and self._memory_ns is not None:
+        if self._memory is not None and len(self._memory):
             dt = max(0.0, (int(now_ns) - self._memory_ns) / 1e9)
             mem = self._memory
             xy = deskew(mem.xy, np.full(len(mem), dt), v, w)
