@@ -66,13 +66,14 @@ _TORN_WRITER = """
     if cpu >= 0:
         os.sched_setaffinity(0, {cpu})
     w = open_writer(ChannelSpec("safe2rich", 1024, sem, ("rich_vm",), "safe_vm"), run_id, impl=impl)
-    print("ready", w.impl, flush=True)
     write = w.write
     k = 0
     while True:
         k += 1
         n = 16 + (k * 37) % 1009
         write(bytes((k & 0xFF,)) * (n - 8) + k.to_bytes(8, "little"), 7 * k)
+        if k == 1:  # after the first message: a reader told "ready" always finds one
+            print("ready", w.impl, flush=True)
 """
 
 
